@@ -1,0 +1,28 @@
+"""Environments by name."""
+
+from __future__ import annotations
+
+import importlib
+
+from envs.base import MetaEnv
+
+# name -> "module:Class"; MJX modules import lazily so the point robots need no MuJoCo compile.
+_ENVS: dict[str, str] = {
+    "point-robot": "envs.point_robot:PointRobot",
+    "sparse-point-robot": "envs.point_robot:SparsePointRobot",
+}
+
+
+def register(name: str, target: str) -> None:
+    _ENVS[name] = target
+
+
+def env_names() -> list[str]:
+    return sorted(_ENVS)
+
+
+def make_env(name: str) -> MetaEnv:
+    if name not in _ENVS:
+        raise ValueError(f"env: unknown environment {name!r}; allowed: {', '.join(env_names())}")
+    module, cls = _ENVS[name].split(":")
+    return getattr(importlib.import_module(module), cls)()
