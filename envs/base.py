@@ -47,6 +47,8 @@ class MetaEnv(abc.ABC):
     use_next_obs_in_context: bool = False
     # cheetah-dir and ant-dir have a fixed set of tasks: test tasks are the training tasks.
     fixed_tasks: bool = False
+    # False for envs that never terminate: the rollout then skips the auto-reset branch.
+    can_terminate: bool = True
 
     @abc.abstractmethod
     def sample_tasks(self, key: jax.Array, n: int) -> Task:

@@ -27,6 +27,7 @@ class PointRobot(MetaEnv):
     obs_size = 2
     action_size = 2
     episode_length = 20
+    can_terminate = False
     max_angle = 2.0 * jnp.pi
 
     def sample_tasks(self, key, n):
