@@ -1,0 +1,396 @@
+"""Run configuration: static fields, traced hyperparameters, presets and validation.
+
+Names follow SPEC section 7. The loss weights, learning rates, `reward_scale`,
+`gamma` and `tau` are traced (they live in `Hyper`, a pytree, so a sweep is a
+vmap); every other field is static and shapes the compiled program.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax.numpy as jnp
+from flax import struct
+
+ALGOS = ("globex", "pearl")
+PRESETS = ("paper", "cpu", "tiny")
+LOCAL_PRIORS = ("previous", "normal")
+LOCAL_INITS = ("encoder_zero", "normal")
+MI_NEGATIVES = ("all_pairs", "other_tasks")
+MATMUL_PRECISIONS = ("highest", "high", "default")
+
+TRACED_FIELDS = (
+    "beta_g",
+    "beta_l",
+    "c_trans",
+    "c_mi",
+    "reward_scale",
+    "gamma",
+    "tau",
+    "lr_encoder",
+    "lr_q",
+    "lr_v",
+    "lr_policy",
+    "lr_mi",
+)
+
+SIZE_FIELDS = (
+    "latent_dim",
+    "batch_size",
+    "context_batch",
+    "meta_batch",
+    "num_train_tasks",
+    "num_test_tasks",
+    "initial_steps",
+    "tasks_per_epoch",
+    "prior_steps",
+    "posterior_steps",
+    "grad_steps_per_epoch",
+    "epochs",
+    "exploration_episodes",
+    "eval_every",
+    "checkpoint_every",
+    "max_to_keep",
+    "club_hidden",
+)
+
+
+class ConfigError(ValueError):
+    """A user-caused configuration error; the message names the field and what is allowed."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Config:
+    env: str = "point-robot"
+    algo: str = "globex"
+    # sizes and schedule
+    latent_dim: int = 5
+    batch_size: int = 256
+    context_batch: int = 64
+    meta_batch: int = 16
+    num_train_tasks: int = 80
+    num_test_tasks: int = 20
+    initial_steps: int = 200
+    tasks_per_epoch: int = 5
+    prior_steps: int = 200
+    posterior_steps: int = 200
+    grad_steps_per_epoch: int = 1000
+    epochs: int = 100
+    # network widths (the `cpu` preset narrows them)
+    encoder_hidden: tuple[int, ...] = (200, 200, 200)
+    decoder_hidden: tuple[int, ...] = (200, 200)
+    rl_hidden: tuple[int, ...] = (300, 300, 300)
+    club_hidden: int = 32
+    # loss weights and optimisation (traced)
+    beta_g: float = 0.01
+    beta_l: float = 0.01
+    c_trans: float = 1.0
+    c_mi: float = 0.1
+    reward_scale: float = 5.0
+    gamma: float = 0.99
+    tau: float = 0.005
+    lr_encoder: float = 3e-4
+    lr_q: float = 3e-4
+    lr_v: float = 3e-4
+    lr_policy: float = 3e-4
+    lr_mi: float = 3e-4
+    # evaluation
+    exploration_episodes: int = 2
+    # switches; None means "the environment's default" (SPEC section 5)
+    use_next_obs_in_context: bool | None = None
+    local_prior: str = "previous"
+    local_init: str = "encoder_zero"
+    mi_negatives: str = "all_pairs"
+    first_posterior_from_prior: bool = True
+    sample_global_embedding: bool = True
+    sample_local_embedding: bool = True
+    # run control
+    eval_every: int = 1
+    checkpoint_every: int = 10
+    max_to_keep: int = 3
+    matmul_precision: str = "highest"
+    # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
+    debug_nan_epoch: int = -1
+    debug_nan_loss: str = "q"
+
+    def replace(self, **kw) -> Config:
+        return dataclasses.replace(self, **kw)
+
+    def to_dict(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        for k, v in d.items():
+            if isinstance(v, tuple):
+                d[k] = list(v)
+        return d
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Config:
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(d) - set(known))
+        if unknown:
+            raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
+        return cls(**kw)
+
+
+@struct.dataclass
+class Hyper:
+    """Traced hyperparameters: float leaves, so a sweep stacks them and vmaps."""
+
+    beta_g: jnp.ndarray
+    beta_l: jnp.ndarray
+    c_trans: jnp.ndarray
+    c_mi: jnp.ndarray
+    reward_scale: jnp.ndarray
+    gamma: jnp.ndarray
+    tau: jnp.ndarray
+    lr_encoder: jnp.ndarray
+    lr_q: jnp.ndarray
+    lr_v: jnp.ndarray
+    lr_policy: jnp.ndarray
+    lr_mi: jnp.ndarray
+
+    @classmethod
+    def from_config(cls, cfg: Config, overrides: dict[str, float] | None = None) -> Hyper:
+        vals = {k: getattr(cfg, k) for k in TRACED_FIELDS}
+        vals.update(overrides or {})
+        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+
+
+# ---------------------------------------------------------------------------
+# Presets (SPEC section 6)
+# ---------------------------------------------------------------------------
+
+_POINT = dict(
+    num_train_tasks=80,
+    num_test_tasks=20,
+    initial_steps=200,
+    tasks_per_epoch=5,
+    prior_steps=200,
+    posterior_steps=200,
+    meta_batch=16,
+    context_batch=64,
+    batch_size=256,
+    grad_steps_per_epoch=1000,
+    reward_scale=100.0,
+    epochs=100,
+)
+
+PAPER: dict[str, dict[str, Any]] = {
+    "point-robot": dict(_POINT),
+    "sparse-point-robot": dict(_POINT, gamma=0.9),
+    "cheetah-vel": dict(
+        epochs=200, num_train_tasks=100, num_test_tasks=30, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=2000, batch_size=256,
+        context_batch=100, meta_batch=16, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.1,
+    ),
+    "cheetah-vel-sparse": dict(
+        epochs=200, num_train_tasks=100, num_test_tasks=30, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=2000, batch_size=256,
+        context_batch=100, meta_batch=16, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.1,
+    ),
+    "cheetah-dir": dict(
+        epochs=1000, num_train_tasks=2, num_test_tasks=2, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=1000, posterior_steps=1000, grad_steps_per_epoch=2000, batch_size=256,
+        context_batch=256, meta_batch=4, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.05,
+    ),
+    "ant-dir": dict(
+        epochs=500, num_train_tasks=2, num_test_tasks=2, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=4000, batch_size=256,
+        context_batch=256, meta_batch=4,
+    ),
+    "humanoid-dir": dict(
+        epochs=500, num_train_tasks=100, num_test_tasks=30, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=4000, batch_size=256,
+        context_batch=256, meta_batch=16,
+    ),
+    "hopper-rand-params": dict(
+        epochs=600, num_train_tasks=40, num_test_tasks=10, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=4000, batch_size=256,
+        context_batch=100, meta_batch=10, beta_g=0.1, beta_l=0.1, c_trans=1.0, c_mi=0.1,
+    ),
+    "walker-rand-params": dict(
+        epochs=600, num_train_tasks=40, num_test_tasks=10, initial_steps=2000, tasks_per_epoch=5,
+        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=4000, batch_size=256,
+        context_batch=100, meta_batch=10, beta_g=0.01, beta_l=0.01, c_trans=0.1, c_mi=0.1,
+    ),
+}
+
+# The `cpu` preset keeps the paper's algorithm and loss settings and shrinks only
+# size fields (widths, batches, gradient steps, epochs) so the demo fits a 2-core CPU.
+CPU_SIZES: dict[str, Any] = dict(
+    encoder_hidden=(64, 64),
+    decoder_hidden=(64, 64),
+    rl_hidden=(128, 128),
+    batch_size=64,
+    context_batch=32,
+    meta_batch=8,
+    grad_steps_per_epoch=250,
+)
+CPU_EPOCHS: dict[str, int] = {"point-robot": 40, "sparse-point-robot": 40}
+
+TINY_SIZES: dict[str, Any] = dict(
+    encoder_hidden=(16, 16),
+    decoder_hidden=(16,),
+    rl_hidden=(16, 16),
+    club_hidden=8,
+    batch_size=8,
+    context_batch=8,
+    meta_batch=2,
+    num_train_tasks=3,
+    num_test_tasks=2,
+    tasks_per_epoch=2,
+    grad_steps_per_epoch=5,
+    exploration_episodes=2,
+    epochs=2,
+)
+
+
+def _tiny_steps(episode_length: int) -> dict[str, int]:
+    return dict(initial_steps=episode_length, prior_steps=episode_length, posterior_steps=episode_length)
+
+
+def make_config(
+    env: str = "point-robot",
+    algo: str = "globex",
+    preset: str = "paper",
+    overrides: dict[str, Any] | None = None,
+    episode_length: int | None = None,
+) -> Config:
+    """Build a config from a preset, then apply user overrides (validated later)."""
+    if algo not in ALGOS:
+        raise ConfigError(f"algo: unknown algorithm {algo!r}; allowed: {', '.join(ALGOS)}")
+    if preset not in PRESETS:
+        raise ConfigError(f"preset: unknown preset {preset!r}; allowed: {', '.join(PRESETS)}")
+    if env not in PAPER:
+        raise ConfigError(f"env: no preset for environment {env!r}; allowed: {', '.join(sorted(PAPER))}")
+    kw: dict[str, Any] = dict(PAPER[env])
+    if algo == "pearl":
+        kw["beta_g"] = 0.1  # PEARL's KL weight (SPEC section 6)
+    if preset == "cpu":
+        kw.update(CPU_SIZES)
+        kw["epochs"] = CPU_EPOCHS.get(env, 5)
+        if env not in CPU_EPOCHS:  # MuJoCo on a CPU: keep one epoch's collection small
+            kw.update(initial_steps=400, prior_steps=200, posterior_steps=200, grad_steps_per_epoch=100)
+    elif preset == "tiny":
+        kw.update(TINY_SIZES)
+        if env in ("cheetah-dir", "ant-dir"):
+            kw.update(num_train_tasks=2, num_test_tasks=2)
+        kw.update(_tiny_steps(episode_length or 20))
+    kw.update(overrides or {})
+    try:
+        return Config(env=env, algo=algo, **kw)
+    except TypeError as e:  # an unknown field name
+        raise ConfigError(str(e)) from None
+
+
+def coerce_value(field: str, text: str) -> Any:
+    """Parse a command-line value for `field` by that field's declared type."""
+    fields = {f.name: f for f in dataclasses.fields(Config)}
+    if field not in fields:
+        raise ConfigError(f"unknown config field {field!r}; see SPEC section 7 for the names")
+    default = getattr(Config(), field)
+    t = fields[field].type
+    try:
+        if isinstance(default, bool) or "bool" in str(t):
+            low = text.strip().lower()
+            if low in ("true", "1", "yes"):
+                return True
+            if low in ("false", "0", "no"):
+                return False
+            raise ValueError
+        if isinstance(default, tuple):
+            return tuple(int(x) for x in text.replace("x", ",").split(",") if x)
+        if isinstance(default, int):
+            f = float(text)
+            if f != int(f):
+                raise ValueError
+            return int(f)
+        if isinstance(default, float):
+            return float(text)
+        return text
+    except ValueError:
+        kind = type(default).__name__ if default is not None else "bool"
+        raise ConfigError(f"{field}: expected a {kind}, got {text!r}") from None
+
+
+def validate(cfg: Config, env: Any) -> None:
+    """Reject a bad config before anything compiles. `env` is the MetaEnv instance."""
+
+    def bad(field: str, msg: str) -> None:
+        raise ConfigError(f"{field}: {msg}")
+
+    if cfg.algo not in ALGOS:
+        bad("algo", f"unknown algorithm {cfg.algo!r}; allowed: {', '.join(ALGOS)}")
+    for name in SIZE_FIELDS:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, int):
+            bad(name, f"expected a positive integer, got {v!r}")
+        if v <= 0:
+            bad(name, f"must be positive, got {v}")
+    for name in ("encoder_hidden", "decoder_hidden", "rl_hidden"):
+        v = getattr(cfg, name)
+        if not isinstance(v, tuple) or not v or any(isinstance(w, bool) or not isinstance(w, int) or w <= 0 for w in v):
+            bad(name, f"expected a non-empty list of positive integers, got {v!r}")
+    for name in TRACED_FIELDS:
+        v = getattr(cfg, name)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+            bad(name, f"expected a finite number, got {v!r}")
+    for name in ("beta_g", "beta_l", "c_trans", "c_mi"):
+        if getattr(cfg, name) < 0:
+            bad(name, f"must be >= 0, got {getattr(cfg, name)}")
+    for name in ("lr_encoder", "lr_q", "lr_v", "lr_policy", "lr_mi", "reward_scale"):
+        if getattr(cfg, name) <= 0:
+            bad(name, f"must be > 0, got {getattr(cfg, name)}")
+    if not 0.0 <= cfg.gamma < 1.0:
+        bad("gamma", f"must be in [0, 1), got {cfg.gamma}")
+    if not 0.0 < cfg.tau <= 1.0:
+        bad("tau", f"must be in (0, 1], got {cfg.tau}")
+    choices = dict(
+        local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
+        matmul_precision=MATMUL_PRECISIONS,
+    )
+    for name, allowed in choices.items():
+        if getattr(cfg, name) not in allowed:
+            bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
+    for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding"):
+        if not isinstance(getattr(cfg, name), bool):
+            bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
+    if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
+        bad("use_next_obs_in_context", f"expected true or false, got {cfg.use_next_obs_in_context!r}")
+    if cfg.env != env.name:
+        bad("env", f"config names {cfg.env!r} but the environment is {env.name!r}")
+    if getattr(env, "fixed_tasks", False):
+        n = 2
+        if cfg.num_train_tasks != n or cfg.num_test_tasks != n:
+            bad("num_train_tasks", f"{cfg.env} has exactly {n} tasks (test = train); set num_train_tasks=num_test_tasks={n}")
+    H = env.episode_length
+    # The context buffer holds a task's most recent prior data (or its initial data):
+    # a context batch must fit inside what one collection writes.
+    ctx_rows = min(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
+    if cfg.context_batch > ctx_rows:
+        bad("context_batch", f"{cfg.context_batch} is larger than the context buffer's {ctx_rows} rows "
+            f"(prior_steps and initial_steps, in whole episodes of {H} steps)")
+    if cfg.batch_size > slots(cfg.initial_steps, H) * H:
+        bad("batch_size", f"{cfg.batch_size} is larger than the {slots(cfg.initial_steps, H) * H} rows "
+            "each task's RL buffer holds after initial_steps")
+    if cfg.mi_negatives == "other_tasks" and cfg.meta_batch < 2:
+        bad("mi_negatives", "other_tasks needs meta_batch >= 2")
+    if cfg.debug_nan_loss not in LOSS_NAMES:
+        bad("debug_nan_loss", f"got {cfg.debug_nan_loss!r}; allowed: {', '.join(LOSS_NAMES)}")
+
+
+LOSS_NAMES = ("q", "v", "policy", "transition", "kl_g", "kl_l", "mi", "club")
+
+
+def slots(steps: int, episode_length: int) -> int:
+    """Episode slots run side by side to collect `steps` (each exactly H steps long)."""
+    return -(-steps // episode_length)
+
+
+def use_next_obs(cfg: Config, env: Any) -> bool:
+    if cfg.use_next_obs_in_context is None:
+        return bool(env.use_next_obs_in_context)
+    return cfg.use_next_obs_in_context

@@ -1,0 +1,114 @@
+"""One episode slot of one task, written once and vmapped everywhere (SPEC section 3).
+
+Within an episode z_g stays fixed and z_l is resampled from q_l(. | c_t) after
+every step. A training slot runs exactly H steps and auto-resets inside the slot
+after a termination (fresh env state, fresh z_g from the same distribution, z_l
+reset). An evaluation episode does not reset: steps after termination are masked.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from globex_jax.distributions import embedding_input, tanh_gaussian_sample
+from globex_jax.replay import Transition, context_vector
+
+
+@struct.dataclass
+class Episode:
+    transitions: Transition  # leaves [H, ...]
+    valid: jax.Array  # [H] 1.0 while the episode runs, 0.0 after a termination (evaluation only)
+    position: jax.Array  # [H, 2] for trajectory plots
+    episode_return: jax.Array  # [] undiscounted, over valid steps
+
+
+class Agent:
+    """The acting side of the networks: how pi and the encoders are queried during a rollout."""
+
+    def __init__(self, cfg, nets, env, use_next_obs: bool):
+        self.cfg, self.nets, self.env, self.use_next_obs = cfg, nets, env, use_next_obs
+        self.globex = cfg.algo == "globex"
+        self.L = cfg.latent_dim
+
+    def global_input(self, key, mu, var):
+        return embedding_input(key, mu, var, self.cfg.sample_global_embedding)
+
+    def local_from_context(self, params, key, ctx):
+        """z_l input after a transition with context ctx [..., C] (empty for PEARL)."""
+        if not self.globex:
+            return jnp.zeros(ctx.shape[:-1] + (0,))
+        mu, var = self.nets.enc_l.apply(params["enc_l"], ctx)
+        return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
+
+    def local_initial(self, params, key, batch_shape=()):
+        """z_l at an episode start: from q_l(. | 0) (`encoder_zero`) or N(0, I) (`normal`)."""
+        if not self.globex:
+            return jnp.zeros(batch_shape + (0,))
+        if self.cfg.local_init == "encoder_zero":
+            return self.local_from_context(params, key, jnp.zeros(batch_shape + (self.nets.context_size,)))
+        mu, var = jnp.zeros(batch_shape + (self.L,)), jnp.ones(batch_shape + (self.L,))
+        return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
+
+    def act(self, params, key, obs, zg, zl, deterministic: bool):
+        mean, log_std = self.nets.policy.apply(params["policy"], jnp.concatenate([obs, zg, zl], axis=-1))
+        if deterministic:
+            return jnp.tanh(mean)
+        return tanh_gaussian_sample(key, mean, log_std)[0]
+
+
+def make_episode_fn(agent: Agent, deterministic: bool, auto_reset: bool):
+    """episode(params, task, key, zg_mu [L], zg_var [L]) -> Episode, for one unbatched task."""
+    env = agent.env
+    H = env.episode_length
+    auto_reset = auto_reset and env.can_terminate
+
+    def episode(params, task, key, zg_mu, zg_var):
+        k_reset, k_zg, k_zl, key = jax.random.split(key, 4)
+        state0 = env.reset(k_reset, task)
+        carry0 = (
+            state0,
+            agent.global_input(k_zg, zg_mu, zg_var),
+            agent.local_initial(params, k_zl),
+            jnp.zeros((agent.nets.context_size,)),
+            jnp.ones(()),
+            jnp.zeros((), bool),
+            key,
+        )
+
+        def step(carry, _):
+            state, zg, zl, prev_ctx, is_first, done, key = carry
+            key, k_a, k_zl, k_reset, k_zg, k_zl0 = jax.random.split(key, 6)
+            action = agent.act(params, k_a, state.obs, zg, zl, deterministic)
+            nxt = env.step(state, action, task)
+            ctx = context_vector(state.obs, action, nxt.reward, nxt.obs, agent.use_next_obs)
+            tr = Transition(
+                obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
+                terminal=nxt.terminated.astype(jnp.float32), prev_context=prev_ctx, is_first=is_first,
+            )
+            valid = 1.0 - done.astype(jnp.float32)
+            position = env.task_position(nxt)
+            zl_next = agent.local_from_context(params, k_zl, ctx)
+            if auto_reset:
+                term = nxt.terminated
+                fresh = env.reset(k_reset, task)
+                pick = lambda a, b: jnp.where(term, a, b)  # noqa: E731
+                new_state = jax.tree.map(pick, fresh, nxt)
+                new_zg = pick(agent.global_input(k_zg, zg_mu, zg_var), zg)
+                new_zl = pick(agent.local_initial(params, k_zl0), zl_next)
+                new_prev = pick(jnp.zeros_like(ctx), ctx)
+                new_first = term.astype(jnp.float32)
+                new_done = done
+            else:
+                new_state, new_zg, new_zl, new_prev = nxt, zg, zl_next, ctx
+                new_first = jnp.zeros(())
+                new_done = done | nxt.terminated
+            out = (tr, valid, position)
+            return (new_state, new_zg, new_zl, new_prev, new_first, new_done, key), out
+
+        _, (trs, valid, position) = jax.lax.scan(step, carry0, None, length=H)
+        ret = jnp.sum(jnp.where(valid > 0, trs.reward, 0.0))
+        return Episode(transitions=trs, valid=valid, position=position, episode_return=ret)
+
+    return episode

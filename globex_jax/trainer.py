@@ -1,0 +1,369 @@
+"""TrainState, the fused update, collection and the compiled epoch (SPEC sections 2-3).
+
+`make_trainer(cfg, env)` returns pure functions over one run (one seed, one sweep
+member). `jax.vmap` over a stacked TrainState and stacked `Hyper` runs seeds and
+sweeps as one program; the epoch index stays unbatched so the evaluation `cond`
+is a real branch.
+"""
+
+from __future__ import annotations
+
+from typing import Any, NamedTuple
+
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from envs.base import MetaEnv, num_tasks, take_task
+from globex_jax import losses, replay
+from globex_jax.config import LOSS_NAMES, Config, Hyper, slots, use_next_obs
+from globex_jax.distributions import (
+    embedding_input,
+    product_of_gaussians,
+    tanh_gaussian_sample,
+)
+from globex_jax.evaluate import make_evaluate, summarize
+from globex_jax.networks import Networks
+from globex_jax.replay import Buffer, transition_context
+from globex_jax.rollout import Agent, make_episode_fn
+
+GROUPS = ("encoder", "q", "v", "policy", "club")
+_adam = optax.scale_by_adam()
+
+
+@struct.dataclass
+class TrainState:
+    params: dict
+    target_v: Any
+    opt: dict  # group -> Adam state
+    rl: Buffer
+    ctx: Buffer
+    train_tasks: Any
+    test_tasks: Any
+    key: jax.Array
+    env_steps: jax.Array
+    grad_steps: jax.Array
+    evictions: jax.Array
+
+
+def group_params(params: dict) -> dict:
+    """Parameters by optimiser group: encoders + decoder, Q1 + Q2, V, policy, vCLUB."""
+    enc = {k: params[k] for k in ("enc_g", "enc_l", "dec") if k in params}
+    groups = dict(encoder=enc, q={"q1": params["q1"], "q2": params["q2"]}, v=params["v"], policy=params["policy"])
+    if "club" in params:
+        groups["club"] = params["club"]
+    return groups
+
+
+def adam_step(params, grads, opt_state, lr):
+    """One Adam step with a traced learning rate (so lr can be vmapped)."""
+    updates, opt_state = _adam.update(grads, opt_state, params)
+    return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
+
+
+class Sizes(NamedTuple):
+    H: int
+    prior_slots: int
+    posterior_slots: int
+    initial_slots: int
+    rl_capacity: int
+    ctx_capacity: int
+
+
+def sizes_for(cfg: Config, env: MetaEnv) -> Sizes:
+    H = env.episode_length
+    p, q, i = slots(cfg.prior_steps, H), slots(cfg.posterior_steps, H), slots(cfg.initial_steps, H)
+    rl_cap = replay.rl_capacity(i * H, (p + q) * H, cfg.epochs, cfg.tasks_per_epoch, cfg.num_train_tasks)
+    return Sizes(H, p, q, i, rl_cap, max(i, p) * H)
+
+
+class Trainer:
+    """Pure functions of one run: init, update, collect, evaluate, epoch."""
+
+    def __init__(self, cfg: Config, env: MetaEnv):
+        self.cfg, self.env = cfg, env
+        self.globex = cfg.algo == "globex"
+        self.use_next_obs = use_next_obs(cfg, env)
+        O, A = env.obs_size, env.action_size
+        self.context_sizes = (O, A, 1) + ((O,) if self.use_next_obs else ())
+        self.context_size = sum(self.context_sizes)
+        self.nets = Networks(cfg, O, A, self.context_size)
+        self.agent = Agent(cfg, self.nets, env, self.use_next_obs)
+        self.sizes = sizes_for(cfg, env)
+        self.train_episode = make_episode_fn(self.agent, deterministic=False, auto_reset=True)
+        self.evaluate = make_evaluate(self.agent)
+
+    # ------------------------------------------------------------------ init
+    def init(self, key: jax.Array, train_tasks, test_tasks) -> TrainState:
+        """Networks, optimisers, buffers, and the initial collection (prior z_g) for every training task."""
+        cfg, s = self.cfg, self.sizes
+        k_params, k_collect, key = jax.random.split(key, 3)
+        params = self.nets.init(k_params)
+        opt = {g: _adam.init(p) for g, p in group_params(params).items()}
+        n = num_tasks(train_tasks)
+        O, A, C = self.env.obs_size, self.env.action_size, self.context_size
+        rl = replay.empty_buffer(n, s.rl_capacity, O, A, C)
+        ctx = replay.empty_buffer(n, s.ctx_capacity, O, A, C)
+        rows = self._prior_rows(params, train_tasks, jax.random.split(k_collect, n), s.initial_slots)
+        rl, ctx = replay.fill(rl, rows), replay.fill(ctx, rows)
+        return TrainState(
+            params=params, target_v=params["v"], opt=opt, rl=rl, ctx=ctx,
+            train_tasks=train_tasks, test_tasks=test_tasks, key=key,
+            env_steps=jnp.asarray(n * s.initial_slots * s.H, jnp.int32),
+            grad_steps=jnp.zeros((), jnp.int32), evictions=jnp.zeros((), jnp.int32),
+        )
+
+    def _prior_rows(self, params, tasks, keys, n_slots):
+        """Prior episodes for a batch of tasks [D] with keys [D]: rows [D, n_slots * H, ...]."""
+        L = self.cfg.latent_dim
+        mu, var = jnp.zeros((L,)), jnp.ones((L,))
+
+        def per_task(task, key):
+            ep = jax.vmap(lambda k: self.train_episode(params, task, k, mu, var))(jax.random.split(key, n_slots))
+            return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), ep.transitions)
+
+        return jax.vmap(per_task)(tasks, keys)
+
+    # -------------------------------------------------------------- collect
+    def collect(self, state: TrainState) -> TrainState:
+        """Algorithm 1's data collection for one epoch: `tasks_per_epoch` draws with replacement.
+
+        Phase 1: every draw's prior episodes side by side. Phase 2: every draw's posterior
+        episodes, each with z_g from the posterior of `context_batch` rows of that draw's prior data.
+        """
+        cfg, s, params = self.cfg, self.sizes, state.params
+        key, k_draw, k_prior, k_post = jax.random.split(state.key, 4)
+        D = cfg.tasks_per_epoch
+        draws = jax.random.randint(k_draw, (D,), 0, num_tasks(state.train_tasks))
+        tasks = take_task(state.train_tasks, draws)
+        prior = self._prior_rows(params, tasks, jax.random.split(k_prior, D), s.prior_slots)
+
+        def posterior_task(task, rows, key):
+            def slot(i, k):
+                k_ctx, k_ep = jax.random.split(k)
+                c = transition_context(replay.sample_rows(rows, k_ctx, cfg.context_batch), self.use_next_obs)
+                mu, var = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
+                if cfg.first_posterior_from_prior:
+                    first = i == 0
+                    mu, var = jnp.where(first, 0.0, mu), jnp.where(first, 1.0, var)
+                return self.train_episode(params, task, k_ep, mu, var).transitions
+
+            eps = jax.vmap(slot)(jnp.arange(s.posterior_slots), jax.random.split(key, s.posterior_slots))
+            return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps)
+
+        post = jax.vmap(posterior_task)(tasks, prior, jax.random.split(k_post, D))
+
+        def write(bufs, x):
+            rl, ctx, evicted = bufs
+            task, pr, po = x
+            both = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 0), pr, po)
+            rl, ev = replay.insert(rl, task, both)
+            return (rl, replay.replace(ctx, task, pr), evicted + ev), None
+
+        (rl, ctx, evicted), _ = jax.lax.scan(write, (state.rl, state.ctx, state.evictions), (draws, prior, post))
+        steps = D * (s.prior_slots + s.posterior_slots) * s.H
+        return state.replace(rl=rl, ctx=ctx, evictions=evicted, key=key, env_steps=state.env_steps + steps)
+
+    # --------------------------------------------------------------- update
+    def update(self, state: TrainState, hyper: Hyper, key: jax.Array, poison=0.0):
+        """One fused training step (SPEC section 2), in the code's update order.
+
+        poison: added to the `debug_nan_loss` term (NaN injects a fault for tests; 0 otherwise).
+        Returns (state, metrics) with metrics keyed by loss name.
+        """
+        cfg, nets = self.cfg, self.nets
+        M, N, B, L = cfg.meta_batch, cfg.context_batch, cfg.batch_size, cfg.latent_dim
+        ks = jax.random.split(key, 10)
+        tasks = jax.random.randint(ks[0], (M,), 0, num_tasks(state.train_tasks))
+        cb = replay.sample(state.ctx, ks[1], tasks, N)  # context batch [M, N]
+        rb = replay.sample(state.rl, ks[2], tasks, B)  # RL batch [M, B]
+        eps_g = jax.random.normal(ks[3], (M, L))  # one z_g sample per task per step
+        eps_l = jax.random.normal(ks[4], (M, N, L))
+        params = state.params
+        poisoned = {name: (poison if name == cfg.debug_nan_loss else 0.0) for name in LOSS_NAMES}
+        c = transition_context(cb, self.use_next_obs)  # [M, N, C]
+
+        def encode(p):
+            mu_g, var_g = product_of_gaussians(*nets.enc_g.apply(p["enc_g"], c))
+            out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * eps_g)
+            if self.globex:
+                mu_l, var_l = nets.enc_l.apply(p["enc_l"], c)
+                out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * eps_l)
+            return out
+
+        # 1. vCLUB step on stop-gradient (x = z_l, y = z_g of the row's task).
+        metrics = {}
+        club_params, club_opt = params.get("club"), state.opt.get("club")
+        if self.globex:
+            pre = jax.lax.stop_gradient(encode(params))
+            x = pre["z_l"].reshape(M * N, L)
+            y = jnp.broadcast_to(pre["z_g"][:, None], (M, N, L)).reshape(M * N, L)
+
+            def club_loss(gp):
+                return losses.club_nll(*nets.club.apply(gp, x), y) + poisoned["club"]
+
+            metrics["club"], g = jax.value_and_grad(club_loss)(club_params)
+            club_params, club_opt = adam_step(club_params, g, club_opt, hyper.lr_mi)
+
+        # Local embeddings of the RL rows: z_l from the predecessor's context, z_l' from this transition.
+        k_zl, k_zl1, k_n = ks[5], ks[6], ks[7]
+        zl_rl = self.agent.local_from_context(params, k_zl, rb.prev_context)
+        if self.globex and cfg.local_init == "normal":
+            fresh = embedding_input(
+                k_n, jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding
+            )
+            zl_rl = jnp.where(rb.is_first[..., None] > 0, fresh, zl_rl)
+        zl_rl = jax.lax.stop_gradient(zl_rl)
+        zl_next = jax.lax.stop_gradient(
+            self.agent.local_from_context(params, k_zl1, transition_context(rb, self.use_next_obs))
+        )
+
+        def rl_global(enc):
+            if cfg.sample_global_embedding:
+                zg = enc["z_g"]
+            else:
+                zg = jnp.concatenate([enc["mu_g"], enc["var_g"]], -1)
+            return jnp.broadcast_to(zg[:, None], (M, B, zg.shape[-1]))
+
+        # 2-3. Encoder loss (with L_MI under the updated g) + L_Q, differentiated at the pre-step parameters.
+        def joint_loss(enc_p, q_p):
+            p = dict(params, **enc_p)
+            enc = encode(p)
+            aux = {}
+            if self.globex:
+                z_g_rows = jnp.broadcast_to(enc["z_g"][:, None], (M, N, L))
+                recon = nets.dec.apply(p["dec"], jnp.concatenate([z_g_rows, enc["z_l"]], -1))
+                target = jnp.concatenate(
+                    [cb.obs, cb.action, hyper.reward_scale * cb.reward[..., None]]
+                    + ([cb.next_obs] if self.use_next_obs else []),
+                    -1,
+                )
+                aux["transition"] = losses.transition_loss(recon, target, self.context_sizes) + poisoned["transition"]
+                if cfg.local_prior == "previous":
+                    mu_p, var_p = nets.enc_l.apply(p["enc_l"], cb.prev_context)
+                else:
+                    mu_p, var_p = jnp.zeros_like(enc["mu_l"]), jnp.ones_like(enc["var_l"])
+                aux["kl_l"] = losses.kl_local(enc["mu_l"], enc["var_l"], mu_p, var_p) + poisoned["kl_l"]
+                g_mu, g_logvar = nets.club.apply(jax.lax.stop_gradient(club_params), enc["z_l"])
+                aux["mi"] = losses.mi_upper_bound(g_mu, g_logvar, enc["z_g"], cfg.mi_negatives) + poisoned["mi"]
+            aux["kl_g"] = losses.kl_global(enc["mu_g"], enc["var_g"]) + poisoned["kl_g"]
+
+            zg = rl_global(enc)
+            sa = jnp.concatenate([rb.obs, rb.action, zg, zl_rl], -1)
+            q1 = nets.q.apply(q_p["q1"], sa)
+            q2 = nets.q.apply(q_p["q2"], sa)
+            v_next = nets.v.apply(
+                state.target_v, jnp.concatenate([rb.next_obs, jax.lax.stop_gradient(zg), zl_next], -1)
+            )
+            q_target = jax.lax.stop_gradient(
+                hyper.reward_scale * rb.reward + (1.0 - rb.terminal) * hyper.gamma * v_next
+            )
+            aux["q"] = losses.q_loss(q1, q2, q_target) + poisoned["q"]
+            if self.globex:
+                enc_loss = (
+                    hyper.c_trans * aux["transition"]
+                    + hyper.beta_g * aux["kl_g"]
+                    + (hyper.beta_l / N) * aux["kl_l"]
+                    + hyper.c_mi * aux["mi"]
+                )
+            else:
+                enc_loss = hyper.beta_g * aux["kl_g"]
+            return enc_loss + aux["q"], (aux, jax.lax.stop_gradient(zg))
+
+        groups = group_params(params)
+        (_, (aux, zg_sg)), (g_enc, g_q) = jax.value_and_grad(joint_loss, argnums=(0, 1), has_aux=True)(
+            groups["encoder"], groups["q"]
+        )
+        metrics.update(aux)
+        enc_new, enc_opt = adam_step(groups["encoder"], g_enc, state.opt["encoder"], hyper.lr_encoder)
+        q_new, q_opt = adam_step(groups["q"], g_q, state.opt["q"], hyper.lr_q)
+
+        # 4. L_V and L_pi with the updated Q; one reparameterised a ~ pi shared by both.
+        s_z = jnp.concatenate([rb.obs, zg_sg, zl_rl], -1)
+        k_pi = ks[8]
+
+        def pi_loss(pol_p):
+            mean, log_std = nets.policy.apply(pol_p, s_z)
+            a, log_pi = tanh_gaussian_sample(k_pi, mean, log_std)
+            sa = jnp.concatenate([rb.obs, a, zg_sg, zl_rl], -1)
+            min_q = jnp.minimum(nets.q.apply(q_new["q1"], sa), nets.q.apply(q_new["q2"], sa))
+            return losses.policy_loss(log_pi, min_q) + poisoned["policy"], (min_q, log_pi)
+
+        (metrics["policy"], (min_q, log_pi)), g_pi = jax.value_and_grad(pi_loss, has_aux=True)(params["policy"])
+        v_target = jax.lax.stop_gradient(min_q - log_pi)
+
+        def v_loss(v_p):
+            return losses.v_loss(nets.v.apply(v_p, s_z), v_target) + poisoned["v"]
+
+        metrics["v"], g_v = jax.value_and_grad(v_loss)(params["v"])
+        # 5. V step; 6. Polyak target V; 7. policy step.
+        v_new, v_opt = adam_step(params["v"], g_v, state.opt["v"], hyper.lr_v)
+        target_v = optax.incremental_update(v_new, state.target_v, hyper.tau)
+        pol_new, pol_opt = adam_step(params["policy"], g_pi, state.opt["policy"], hyper.lr_policy)
+
+        new_params = dict(params, **enc_new, **q_new, v=v_new, policy=pol_new)
+        opt = dict(state.opt, encoder=enc_opt, q=q_opt, v=v_opt, policy=pol_opt)
+        if self.globex:
+            new_params["club"] = club_params
+            opt["club"] = club_opt
+        state = state.replace(params=new_params, opt=opt, target_v=target_v, grad_steps=state.grad_steps + 1)
+        return state, metrics
+
+    # ---------------------------------------------------------------- epoch
+    def loss_names(self):
+        return LOSS_NAMES if self.globex else ("q", "v", "policy", "kl_g")
+
+    def train(self, state: TrainState, hyper: Hyper, poison=0.0):
+        """`grad_steps_per_epoch` fused updates in one lax.scan. Metrics: per-loss mean and first
+        non-finite step (-1 if none)."""
+        key, k_train = jax.random.split(state.key)
+        state = state.replace(key=key)
+        G = self.cfg.grad_steps_per_epoch
+
+        def body(st, k):
+            st, m = self.update(st, hyper, k, poison)
+            return st, m
+
+        state, per_step = jax.lax.scan(body, state, jax.random.split(k_train, G))
+        out = {}
+        for name in self.loss_names():
+            vals = per_step[name]
+            bad = ~jnp.isfinite(vals)
+            out[f"loss/{name}"] = jnp.mean(vals)
+            out[f"nonfinite_step/{name}"] = jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
+        return state, out
+
+    def eval_metrics(self, state: TrainState):
+        key, k_eval = jax.random.split(state.key)
+        return state.replace(key=key), summarize(self.evaluate(state.params, state.test_tasks, k_eval))
+
+    def epoch(self, state: TrainState, hyper: Hyper, epoch_idx: jax.Array):
+        """One compiled epoch: collect, train, evaluate (when epoch_idx is an evaluation epoch).
+
+        epoch_idx is 0-based and must stay unbatched under vmap.
+        """
+        cfg = self.cfg
+        state = self.collect(state)
+        poison = jnp.where(epoch_idx == cfg.debug_nan_epoch, jnp.nan, 0.0)
+        state, metrics = self.train(state, hyper, poison)
+        do_eval = is_eval_epoch(epoch_idx, cfg)
+        zeros = dict(adapt_return=jnp.zeros(()), adapt_return_std=jnp.zeros(()), explore_return=jnp.zeros(()))
+        state, ev = jax.lax.cond(do_eval, self.eval_metrics, lambda st: (st, zeros), state)
+        metrics.update(ev)
+        metrics.update(env_steps=state.env_steps, grad_steps=state.grad_steps, evictions=state.evictions)
+        nonfinite_params = jnp.logical_not(
+            jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in jax.tree.leaves(state.params)]))
+        )
+        metrics["nonfinite_params"] = nonfinite_params
+        return state, metrics
+
+
+def is_eval_epoch(epoch_idx, cfg: Config):
+    """Evaluate after every `eval_every`-th epoch and after the last one."""
+    return ((epoch_idx + 1) % cfg.eval_every == 0) | (epoch_idx == cfg.epochs - 1)
+
+
+def make_trainer(cfg: Config, env: MetaEnv) -> Trainer:
+    return Trainer(cfg, env)
+
