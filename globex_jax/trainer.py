@@ -62,6 +62,19 @@ def adam_step(params, grads, opt_state, lr):
     return jax.tree.map(lambda p, u: p - lr * u, params, updates), opt_state
 
 
+@struct.dataclass
+class Batch:
+    """One training step's data: context rows [M, N], RL rows [M, B], noise, and stop-gradient z_l."""
+
+    ctx: Any
+    rl: Any
+    eps_g: jax.Array  # [M, L]: one z_g sample per task per step, shared by every loss
+    eps_l: jax.Array  # [M, N, L]
+    zl: jax.Array  # [M, B, .] z_l ~ q_l(.|c_{t-1}) of the RL rows
+    zl_next: jax.Array  # [M, B, .] z_l' ~ q_l(.|c_t)
+    key_pi: jax.Array
+
+
 class Sizes(NamedTuple):
     H: int
     prior_slots: int
@@ -166,149 +179,156 @@ class Trainer:
         return state.replace(rl=rl, ctx=ctx, evictions=evicted, key=key, env_steps=state.env_steps + steps)
 
     # --------------------------------------------------------------- update
+    def sample_batch(self, state: TrainState, key: jax.Array) -> Batch:
+        """A meta-batch: tasks uniformly with replacement, then each task's context and RL rows."""
+        cfg = self.cfg
+        M, N, B, L = cfg.meta_batch, cfg.context_batch, cfg.batch_size, cfg.latent_dim
+        ks = jax.random.split(key, 7)
+        tasks = jax.random.randint(ks[0], (M,), 0, num_tasks(state.train_tasks))
+        rb = replay.sample(state.rl, ks[2], tasks, B)
+        # The RL rows' local embeddings: z_l ~ q_l(.|c_{t-1}) and z_l' ~ q_l(.|c_t), both stop-gradient.
+        zl = self.agent.local_from_context(state.params, ks[5], rb.prev_context)
+        if self.globex and cfg.local_init == "normal":
+            fresh = embedding_input(ks[6], jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding)
+            zl = jnp.where(rb.is_first[..., None] > 0, fresh, zl)
+        k_next = jax.random.fold_in(ks[5], 1)
+        zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
+        return Batch(
+            ctx=replay.sample(state.ctx, ks[1], tasks, N), rl=rb,
+            eps_g=jax.random.normal(ks[3], (M, L)), eps_l=jax.random.normal(ks[4], (M, N, L)),
+            zl=jax.lax.stop_gradient(zl), zl_next=jax.lax.stop_gradient(zl_next),
+            key_pi=jax.random.fold_in(ks[6], 1),
+        )
+
+    def encode(self, params, batch: Batch) -> dict:
+        """Global posterior of each task's context [M, L] and per-row local posteriors [M, N, L], with samples."""
+        c = transition_context(batch.ctx, self.use_next_obs)
+        mu_g, var_g = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
+        out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * batch.eps_g)
+        if self.globex:
+            mu_l, var_l = self.nets.enc_l.apply(params["enc_l"], c)
+            out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l)
+        return out
+
+    def club_loss(self, club_params, enc: dict):
+        """Eq. 4 on stop-gradient (x = z_l of each context row, y = z_g of its task)."""
+        M, N, L = enc["z_l"].shape
+        x = jax.lax.stop_gradient(enc["z_l"]).reshape(M * N, L)
+        y = jax.lax.stop_gradient(jnp.broadcast_to(enc["z_g"][:, None], (M, N, L))).reshape(M * N, L)
+        return losses.club_nll(*self.nets.club.apply(club_params, x), y)
+
+    def rl_global(self, enc: dict):
+        """What pi, Q and V see of z_g for the RL rows [M, B, .]: the sample, or [mu, var]."""
+        B = self.cfg.batch_size
+        zg = enc["z_g"] if self.cfg.sample_global_embedding else jnp.concatenate([enc["mu_g"], enc["var_g"]], -1)
+        return jnp.broadcast_to(zg[:, None], (zg.shape[0], B, zg.shape[-1]))
+
+    def joint_loss(self, params, target_v, batch: Batch, hyper: Hyper, poisoned: dict):
+        """Encoder loss (Eqs. 1-3) + L_Q (Eq. 5) at `params`; g (params["club"]) is held fixed.
+
+        Returns (encoder loss + L_Q, (loss terms, stop-gradient z_g input of the RL rows)).
+        Only z_g carries gradient from L_Q, into the global encoder.
+        """
+        cfg, nets, cb, rb = self.cfg, self.nets, batch.ctx, batch.rl
+        enc = self.encode(params, batch)
+        aux = {}
+        if self.globex:
+            M, N, L = enc["z_l"].shape
+            z_g_rows = jnp.broadcast_to(enc["z_g"][:, None], (M, N, L))
+            recon = nets.dec.apply(params["dec"], jnp.concatenate([z_g_rows, enc["z_l"]], -1))
+            target = jnp.concatenate(
+                [cb.obs, cb.action, hyper.reward_scale * cb.reward[..., None]]
+                + ([cb.next_obs] if self.use_next_obs else []),
+                -1,
+            )
+            aux["transition"] = losses.transition_loss(recon, target, self.context_sizes) + poisoned["transition"]
+            if cfg.local_prior == "previous":
+                mu_p, var_p = nets.enc_l.apply(params["enc_l"], cb.prev_context)
+            else:
+                mu_p, var_p = jnp.zeros_like(enc["mu_l"]), jnp.ones_like(enc["var_l"])
+            aux["kl_l"] = losses.kl_local(enc["mu_l"], enc["var_l"], mu_p, var_p) + poisoned["kl_l"]
+            g_mu, g_logvar = nets.club.apply(jax.lax.stop_gradient(params["club"]), enc["z_l"])
+            aux["mi"] = losses.mi_upper_bound(g_mu, g_logvar, enc["z_g"], cfg.mi_negatives) + poisoned["mi"]
+        aux["kl_g"] = losses.kl_global(enc["mu_g"], enc["var_g"]) + poisoned["kl_g"]
+
+        zg = self.rl_global(enc)
+        sa = jnp.concatenate([rb.obs, rb.action, zg, batch.zl], -1)
+        q1, q2 = nets.q.apply(params["q1"], sa), nets.q.apply(params["q2"], sa)
+        v_next = nets.v.apply(target_v, jnp.concatenate([rb.next_obs, jax.lax.stop_gradient(zg), batch.zl_next], -1))
+        q_target = jax.lax.stop_gradient(hyper.reward_scale * rb.reward + (1.0 - rb.terminal) * hyper.gamma * v_next)
+        aux["q"] = losses.q_loss(q1, q2, q_target) + poisoned["q"]
+        if self.globex:
+            enc_loss = (
+                hyper.c_trans * aux["transition"]
+                + hyper.beta_g * aux["kl_g"]
+                + (hyper.beta_l / cfg.context_batch) * aux["kl_l"]
+                + hyper.c_mi * aux["mi"]
+            )
+        else:
+            enc_loss = hyper.beta_g * aux["kl_g"]
+        return enc_loss + aux["q"], (aux, jax.lax.stop_gradient(zg))
+
+    def actor_losses(self, policy_params, v_params, q_params, batch: Batch, zg_sg, poisoned: dict):
+        """Eqs. 6-7 with one reparameterised a ~ pi shared by L_pi and L_V; every z is stop-gradient.
+
+        Returns (L_pi, L_V). Differentiate L_pi w.r.t. policy_params and L_V w.r.t. v_params.
+        """
+        nets, rb = self.nets, batch.rl
+        s_z = jnp.concatenate([rb.obs, zg_sg, batch.zl], -1)
+        mean, log_std = nets.policy.apply(policy_params, s_z)
+        a, log_pi = tanh_gaussian_sample(batch.key_pi, mean, log_std)
+        sa = jnp.concatenate([rb.obs, a, zg_sg, batch.zl], -1)
+        min_q = jnp.minimum(nets.q.apply(q_params["q1"], sa), nets.q.apply(q_params["q2"], sa))
+        l_pi = losses.policy_loss(log_pi, min_q) + poisoned["policy"]
+        v_target = jax.lax.stop_gradient(min_q - log_pi)
+        l_v = losses.v_loss(nets.v.apply(v_params, s_z), v_target) + poisoned["v"]
+        return l_pi, l_v
+
     def update(self, state: TrainState, hyper: Hyper, key: jax.Array, poison=0.0):
         """One fused training step (SPEC section 2), in the code's update order.
 
         poison: added to the `debug_nan_loss` term (NaN injects a fault for tests; 0 otherwise).
-        Returns (state, metrics) with metrics keyed by loss name.
+        Returns (state, metrics keyed by loss name).
         """
-        cfg, nets = self.cfg, self.nets
-        M, N, B, L = cfg.meta_batch, cfg.context_batch, cfg.batch_size, cfg.latent_dim
-        ks = jax.random.split(key, 10)
-        tasks = jax.random.randint(ks[0], (M,), 0, num_tasks(state.train_tasks))
-        cb = replay.sample(state.ctx, ks[1], tasks, N)  # context batch [M, N]
-        rb = replay.sample(state.rl, ks[2], tasks, B)  # RL batch [M, B]
-        eps_g = jax.random.normal(ks[3], (M, L))  # one z_g sample per task per step
-        eps_l = jax.random.normal(ks[4], (M, N, L))
+        cfg = self.cfg
+        batch = self.sample_batch(state, key)
         params = state.params
         poisoned = {name: (poison if name == cfg.debug_nan_loss else 0.0) for name in LOSS_NAMES}
-        c = transition_context(cb, self.use_next_obs)  # [M, N, C]
-
-        def encode(p):
-            mu_g, var_g = product_of_gaussians(*nets.enc_g.apply(p["enc_g"], c))
-            out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * eps_g)
-            if self.globex:
-                mu_l, var_l = nets.enc_l.apply(p["enc_l"], c)
-                out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * eps_l)
-            return out
-
-        # 1. vCLUB step on stop-gradient (x = z_l, y = z_g of the row's task).
-        metrics = {}
-        club_params, club_opt = params.get("club"), state.opt.get("club")
+        metrics, opt = {}, dict(state.opt)
+        # 1. vCLUB step; 2. L_MI below uses the updated g.
         if self.globex:
-            pre = jax.lax.stop_gradient(encode(params))
-            x = pre["z_l"].reshape(M * N, L)
-            y = jnp.broadcast_to(pre["z_g"][:, None], (M, N, L)).reshape(M * N, L)
-
-            def club_loss(gp):
-                return losses.club_nll(*nets.club.apply(gp, x), y) + poisoned["club"]
-
-            metrics["club"], g = jax.value_and_grad(club_loss)(club_params)
-            club_params, club_opt = adam_step(club_params, g, club_opt, hyper.lr_mi)
-
-        # Local embeddings of the RL rows: z_l from the predecessor's context, z_l' from this transition.
-        k_zl, k_zl1, k_n = ks[5], ks[6], ks[7]
-        zl_rl = self.agent.local_from_context(params, k_zl, rb.prev_context)
-        if self.globex and cfg.local_init == "normal":
-            fresh = embedding_input(
-                k_n, jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding
-            )
-            zl_rl = jnp.where(rb.is_first[..., None] > 0, fresh, zl_rl)
-        zl_rl = jax.lax.stop_gradient(zl_rl)
-        zl_next = jax.lax.stop_gradient(
-            self.agent.local_from_context(params, k_zl1, transition_context(rb, self.use_next_obs))
-        )
-
-        def rl_global(enc):
-            if cfg.sample_global_embedding:
-                zg = enc["z_g"]
-            else:
-                zg = jnp.concatenate([enc["mu_g"], enc["var_g"]], -1)
-            return jnp.broadcast_to(zg[:, None], (M, B, zg.shape[-1]))
-
-        # 2-3. Encoder loss (with L_MI under the updated g) + L_Q, differentiated at the pre-step parameters.
-        def joint_loss(enc_p, q_p):
-            p = dict(params, **enc_p)
-            enc = encode(p)
-            aux = {}
-            if self.globex:
-                z_g_rows = jnp.broadcast_to(enc["z_g"][:, None], (M, N, L))
-                recon = nets.dec.apply(p["dec"], jnp.concatenate([z_g_rows, enc["z_l"]], -1))
-                target = jnp.concatenate(
-                    [cb.obs, cb.action, hyper.reward_scale * cb.reward[..., None]]
-                    + ([cb.next_obs] if self.use_next_obs else []),
-                    -1,
-                )
-                aux["transition"] = losses.transition_loss(recon, target, self.context_sizes) + poisoned["transition"]
-                if cfg.local_prior == "previous":
-                    mu_p, var_p = nets.enc_l.apply(p["enc_l"], cb.prev_context)
-                else:
-                    mu_p, var_p = jnp.zeros_like(enc["mu_l"]), jnp.ones_like(enc["var_l"])
-                aux["kl_l"] = losses.kl_local(enc["mu_l"], enc["var_l"], mu_p, var_p) + poisoned["kl_l"]
-                g_mu, g_logvar = nets.club.apply(jax.lax.stop_gradient(club_params), enc["z_l"])
-                aux["mi"] = losses.mi_upper_bound(g_mu, g_logvar, enc["z_g"], cfg.mi_negatives) + poisoned["mi"]
-            aux["kl_g"] = losses.kl_global(enc["mu_g"], enc["var_g"]) + poisoned["kl_g"]
-
-            zg = rl_global(enc)
-            sa = jnp.concatenate([rb.obs, rb.action, zg, zl_rl], -1)
-            q1 = nets.q.apply(q_p["q1"], sa)
-            q2 = nets.q.apply(q_p["q2"], sa)
-            v_next = nets.v.apply(
-                state.target_v, jnp.concatenate([rb.next_obs, jax.lax.stop_gradient(zg), zl_next], -1)
-            )
-            q_target = jax.lax.stop_gradient(
-                hyper.reward_scale * rb.reward + (1.0 - rb.terminal) * hyper.gamma * v_next
-            )
-            aux["q"] = losses.q_loss(q1, q2, q_target) + poisoned["q"]
-            if self.globex:
-                enc_loss = (
-                    hyper.c_trans * aux["transition"]
-                    + hyper.beta_g * aux["kl_g"]
-                    + (hyper.beta_l / N) * aux["kl_l"]
-                    + hyper.c_mi * aux["mi"]
-                )
-            else:
-                enc_loss = hyper.beta_g * aux["kl_g"]
-            return enc_loss + aux["q"], (aux, jax.lax.stop_gradient(zg))
-
-        groups = group_params(params)
-        (_, (aux, zg_sg)), (g_enc, g_q) = jax.value_and_grad(joint_loss, argnums=(0, 1), has_aux=True)(
-            groups["encoder"], groups["q"]
-        )
+            enc = self.encode(params, batch)
+            club_l, g = jax.value_and_grad(lambda gp: self.club_loss(gp, enc) + poisoned["club"])(params["club"])
+            metrics["club"] = club_l
+            club_new, opt["club"] = adam_step(params["club"], g, opt["club"], hyper.lr_mi)
+            params = dict(params, club=club_new)
+        # 3. Encoder and Q steps from one gradient of (encoder loss + L_Q) at the pre-step parameters.
+        grads, (aux, zg_sg) = jax.grad(self.joint_loss, has_aux=True)(params, state.target_v, batch, hyper, poisoned)
         metrics.update(aux)
-        enc_new, enc_opt = adam_step(groups["encoder"], g_enc, state.opt["encoder"], hyper.lr_encoder)
-        q_new, q_opt = adam_step(groups["q"], g_q, state.opt["q"], hyper.lr_q)
-
-        # 4. L_V and L_pi with the updated Q; one reparameterised a ~ pi shared by both.
-        s_z = jnp.concatenate([rb.obs, zg_sg, zl_rl], -1)
-        k_pi = ks[8]
-
-        def pi_loss(pol_p):
-            mean, log_std = nets.policy.apply(pol_p, s_z)
-            a, log_pi = tanh_gaussian_sample(k_pi, mean, log_std)
-            sa = jnp.concatenate([rb.obs, a, zg_sg, zl_rl], -1)
-            min_q = jnp.minimum(nets.q.apply(q_new["q1"], sa), nets.q.apply(q_new["q2"], sa))
-            return losses.policy_loss(log_pi, min_q) + poisoned["policy"], (min_q, log_pi)
-
-        (metrics["policy"], (min_q, log_pi)), g_pi = jax.value_and_grad(pi_loss, has_aux=True)(params["policy"])
-        v_target = jax.lax.stop_gradient(min_q - log_pi)
-
-        def v_loss(v_p):
-            return losses.v_loss(nets.v.apply(v_p, s_z), v_target) + poisoned["v"]
-
-        metrics["v"], g_v = jax.value_and_grad(v_loss)(params["v"])
+        groups, g_groups = group_params(params), group_params(grads)
+        enc_new, opt["encoder"] = adam_step(groups["encoder"], g_groups["encoder"], opt["encoder"], hyper.lr_encoder)
+        q_new, opt["q"] = adam_step(groups["q"], g_groups["q"], opt["q"], hyper.lr_q)
+        # 4. L_V and L_pi with the updated Q.
+        (l_pi, l_v), (g_pi, g_v) = self._actor_grads(params, q_new, batch, zg_sg, poisoned)
+        metrics.update(policy=l_pi, v=l_v)
         # 5. V step; 6. Polyak target V; 7. policy step.
-        v_new, v_opt = adam_step(params["v"], g_v, state.opt["v"], hyper.lr_v)
+        v_new, opt["v"] = adam_step(params["v"], g_v, opt["v"], hyper.lr_v)
         target_v = optax.incremental_update(v_new, state.target_v, hyper.tau)
-        pol_new, pol_opt = adam_step(params["policy"], g_pi, state.opt["policy"], hyper.lr_policy)
-
+        pol_new, opt["policy"] = adam_step(params["policy"], g_pi, opt["policy"], hyper.lr_policy)
         new_params = dict(params, **enc_new, **q_new, v=v_new, policy=pol_new)
-        opt = dict(state.opt, encoder=enc_opt, q=q_opt, v=v_opt, policy=pol_opt)
-        if self.globex:
-            new_params["club"] = club_params
-            opt["club"] = club_opt
         state = state.replace(params=new_params, opt=opt, target_v=target_v, grad_steps=state.grad_steps + 1)
         return state, metrics
+
+    def _actor_grads(self, params, q_new, batch, zg_sg, poisoned):
+        def l_pi(pp):
+            return self.actor_losses(pp, params["v"], q_new, batch, zg_sg, poisoned)[0]
+
+        def l_v(vp):
+            return self.actor_losses(params["policy"], vp, q_new, batch, zg_sg, poisoned)[1]
+
+        lp, gp = jax.value_and_grad(l_pi)(params["policy"])
+        lv, gv = jax.value_and_grad(l_v)(params["v"])
+        return (lp, lv), (gp, gv)
 
     # ---------------------------------------------------------------- epoch
     def loss_names(self):

@@ -1,0 +1,53 @@
+"""Metric sinks written between compiled epochs: JSON lines, CSV and TensorBoard events."""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+
+
+class MetricsLog:
+    """Appends one row per evaluated epoch per run to metrics.jsonl and metrics.csv, and to TensorBoard."""
+
+    def __init__(self, out_dir: str):
+        self.out_dir = out_dir
+        self.jsonl = open(os.path.join(out_dir, "metrics.jsonl"), "a")
+        self.csv_path = os.path.join(out_dir, "metrics.csv")
+        self._csv = None
+        self._writer = None
+        self._fields: list[str] | None = None
+        from tensorboardX import SummaryWriter
+
+        self.tb = SummaryWriter(os.path.join(out_dir, "tb"))
+
+    def write(self, rows: list[dict]) -> None:
+        for row in rows:
+            self.jsonl.write(json.dumps(row) + "\n")
+            if self._writer is None:
+                new = not os.path.exists(self.csv_path) or os.path.getsize(self.csv_path) == 0
+                self._csv = open(self.csv_path, "a", newline="")
+                self._fields = list(row)
+                self._writer = csv.DictWriter(self._csv, fieldnames=self._fields)
+                if new:
+                    self._writer.writeheader()
+            self._writer.writerow(row)
+            tag = "/".join(f"{k}={v}" for k, v in row.items() if k not in _METRIC_KEYS and k != "epoch")
+            for k, v in row.items():
+                if k in _METRIC_KEYS:
+                    self.tb.add_scalar(f"{tag}/{k}", v, row["env_steps"])
+        self.jsonl.flush()
+        if self._csv is not None:
+            self._csv.flush()
+
+    def close(self) -> None:
+        self.jsonl.close()
+        if self._csv is not None:
+            self._csv.close()
+        self.tb.close()
+
+
+_METRIC_KEYS = {
+    "adapt_return", "adapt_return_std", "explore_return", "grad_steps", "evictions",
+    "loss/q", "loss/v", "loss/policy", "loss/transition", "loss/kl_g", "loss/kl_l", "loss/mi", "loss/club",
+}

@@ -1,0 +1,183 @@
+"""The Python side of a run: set up, then watch the compiled epochs.
+
+Seeds and sweep values are one leading batch axis R of the TrainState and of
+`Hyper`; the epoch is `jit(vmap(epoch))`, compiled once ahead of time. Between
+epochs Python only logs, checks for non-finite values and checkpoints.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import itertools
+import math
+import time
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs.base import MetaEnv
+from envs.registry import make_env
+from globex_jax.config import LOSS_NAMES, TRACED_FIELDS, Config, ConfigError, Hyper, validate
+from globex_jax.trainer import Trainer, TrainState, is_eval_epoch
+
+
+class NonFiniteError(RuntimeError):
+    """A loss or parameter went NaN/inf; the message names the loss, the epoch and the run."""
+
+
+@dataclasses.dataclass(frozen=True)
+class RunSpec:
+    """One member of the batch: a seed and the swept values it uses."""
+
+    seed: int
+    swept: tuple[tuple[str, float], ...] = ()
+
+    def label(self) -> str:
+        parts = [f"seed {self.seed}"] + [f"{k}={v:g}" for k, v in self.swept]
+        return ", ".join(parts)
+
+    def as_dict(self) -> dict:
+        return {"seed": self.seed, **dict(self.swept)}
+
+
+def parse_seeds(text: str) -> list[int]:
+    try:
+        seeds = [int(s) for s in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"seeds: expected a comma-separated list of integers, got {text!r}") from None
+    if not seeds or any(s < 0 for s in seeds):
+        raise ConfigError(f"seeds: expected non-negative integers, got {text!r}")
+    if len(set(seeds)) != len(seeds):
+        raise ConfigError(f"seeds: repeated seed in {text!r}")
+    return seeds
+
+
+def parse_sweep(items: list[str]) -> dict[str, list[float]]:
+    """`field=v1,v2,...` strings -> {field: values}; only traced fields can be swept."""
+    sweep: dict[str, list[float]] = {}
+    for item in items:
+        if "=" not in item:
+            raise ConfigError(f"sweep: expected field=v1,v2,..., got {item!r}")
+        field, _, vals = item.partition("=")
+        field = field.strip()
+        if field not in TRACED_FIELDS:
+            known = {f.name for f in dataclasses.fields(Config)}
+            what = "is static (it shapes the compiled program)" if field in known else "is not a config field"
+            raise ConfigError(f"sweep: {field!r} {what}; sweepable fields: {', '.join(TRACED_FIELDS)}")
+        if field in sweep:
+            raise ConfigError(f"sweep: {field!r} given twice")
+        try:
+            values = [float(v) for v in vals.split(",")]
+        except ValueError:
+            raise ConfigError(f"sweep: {field} needs comma-separated numbers, got {vals!r}") from None
+        if not values or any(not math.isfinite(v) for v in values):
+            raise ConfigError(f"sweep: {field} needs finite numbers, got {vals!r}")
+        sweep[field] = values
+    return sweep
+
+
+def make_specs(seeds: list[int], sweep: dict[str, list[float]]) -> list[RunSpec]:
+    fields = list(sweep)
+    combos = list(itertools.product(*(sweep[f] for f in fields))) if fields else [()]
+    return [RunSpec(seed, tuple(zip(fields, combo))) for combo in combos for seed in seeds]
+
+
+def _stack(trees):
+    return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
+
+
+class Experiment:
+    """Everything of one batched run that is fixed before the first epoch."""
+
+    def __init__(self, cfg: Config, specs: list[RunSpec], env: MetaEnv | None = None):
+        self.env = env if env is not None else make_env(cfg.env)
+        validate(cfg, self.env)
+        for spec in specs:
+            validate(cfg.replace(**dict(spec.swept)), self.env)
+        jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
+        self.cfg, self.specs = cfg, specs
+        self.trainer = Trainer(cfg, self.env)
+        self.hyper = _stack([Hyper.from_config(cfg, dict(s.swept)) for s in specs])
+        self.trace_count = 0
+        self._compiled: Callable | None = None
+        self.compile_s = 0.0
+
+        def epoch(states, hypers, epoch_idx):
+            self.trace_count += 1  # a Python side effect: runs once per trace, never per call
+            return jax.vmap(self.trainer.epoch, in_axes=(0, 0, None))(states, hypers, epoch_idx)
+
+        self._epoch = jax.jit(epoch, donate_argnums=0)
+        self._init = jax.jit(jax.vmap(self.trainer.init))
+
+    def init_state(self) -> TrainState:
+        """Task banks are sampled on the host per seed with their own key; the rest is one jitted vmap."""
+        cfg = self.cfg
+        banks = [
+            self.env.task_banks(jax.random.fold_in(jax.random.PRNGKey(s.seed), 1), cfg.num_train_tasks,
+                                cfg.num_test_tasks)
+            for s in self.specs
+        ]
+        keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in self.specs])
+        return self._init(keys, _stack([b[0] for b in banks]), _stack([b[1] for b in banks]))
+
+    def compile(self, states: TrainState) -> float:
+        """Compile the epoch once, ahead of time. Returns the compile seconds."""
+        if self._compiled is None:
+            t0 = time.perf_counter()
+            self._compiled = self._epoch.lower(states, self.hyper, jnp.int32(0)).compile()
+            self.compile_s = time.perf_counter() - t0
+        return self.compile_s
+
+    def epoch(self, states: TrainState, epoch_idx: int):
+        """Run one compiled epoch with no implicit host transfers; returns (states, host metrics)."""
+        self.compile(states)
+        ep = jax.device_put(np.int32(epoch_idx))
+        with jax.transfer_guard("disallow"):
+            states, metrics = self._compiled(states, self.hyper, ep)
+        return states, jax.device_get(metrics)
+
+    def check_finite(self, metrics: dict, epoch_idx: int) -> None:
+        """Stop on the first non-finite loss (by gradient step, then update order) or parameter."""
+        names = self.trainer.loss_names()
+        for r, spec in enumerate(self.specs):
+            steps = {n: int(metrics[f"nonfinite_step/{n}"][r]) for n in names}
+            bad = [(s, LOSS_NAMES.index(n), n) for n, s in steps.items() if s >= 0]
+            if bad:
+                step, _, name = min(bad)
+                raise NonFiniteError(
+                    f"non-finite loss/{name} at epoch {epoch_idx + 1} (gradient step {step} of that epoch), "
+                    f"run {spec.label()}"
+                )
+            if bool(metrics["nonfinite_params"][r]):
+                raise NonFiniteError(f"non-finite parameters at epoch {epoch_idx + 1}, run {spec.label()}")
+
+    def rows(self, metrics: dict, epoch_idx: int, wall_s: float) -> list[dict[str, Any]]:
+        """One metrics row per run for an evaluated epoch (SPEC section 7 keys)."""
+        if not bool(is_eval_epoch(epoch_idx, self.cfg)):
+            return []
+        out = []
+        for r, spec in enumerate(self.specs):
+            row: dict[str, Any] = {"epoch": epoch_idx + 1, **spec.as_dict()}
+            row.update(
+                env_steps=int(metrics["env_steps"][r]),
+                grad_steps=int(metrics["grad_steps"][r]),
+                wall_s=round(wall_s, 3),
+                adapt_return=float(metrics["adapt_return"][r]),
+                adapt_return_std=float(metrics["adapt_return_std"][r]),
+                explore_return=float(metrics["explore_return"][r]),
+            )
+            for name in self.trainer.loss_names():
+                row[f"loss/{name}"] = float(metrics[f"loss/{name}"][r])
+            row["evictions"] = int(metrics["evictions"][r])
+            out.append(row)
+        return out
+
+    def trajectories(self, states: TrainState, n_tasks: int = 4):
+        """Evaluation rollouts of the first test tasks of run 0, for plots."""
+        one = jax.tree.map(lambda x: x[0], states)
+        n = min(n_tasks, self.cfg.num_test_tasks)
+        tasks = jax.tree.map(lambda x: x[:n], one.test_tasks)
+        res = jax.jit(self.trainer.evaluate)(one.params, tasks, jax.random.PRNGKey(12345))
+        return jax.device_get(res), jax.device_get(tasks)
