@@ -38,6 +38,8 @@ def make_evaluate(agent: Agent):
             explore_zg_var=jnp.broadcast_to(prior_var, (E, L)),
             adapt_zg_mu=post_mu,
             adapt_zg_var=post_var,
+            explore_transitions=explore.transitions,  # leaves [E, H, ...]
+            adapt_transitions=adapt.transitions,
             explore_position=explore.position,  # [E, H, 2]
             explore_valid=explore.valid,
             adapt_position=adapt.position,  # [H, 2]

@@ -1,0 +1,88 @@
+"""The fused update: gradient routing, KL_l's stored predecessor, vCLUB's own step, and Algorithm 2."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from globex_jax.config import LOSS_NAMES
+from globex_jax.distributions import kl_normal, product_of_gaussians
+from globex_jax.replay import transition_context
+
+NO_POISON = {n: 0.0 for n in LOSS_NAMES}
+
+
+def _batch(tiny, seed=0):
+    return jax.jit(tiny.trainer.sample_batch)(tiny.state, jax.random.PRNGKey(seed))
+
+
+def _zero(tree):
+    return all(bool(jnp.all(x == 0)) for x in jax.tree.leaves(tree))
+
+
+def test_gradient_routing(tiny):
+    t, st, b = tiny.trainer, tiny.state, _batch(tiny)
+    p = st.params
+
+    def term(name):
+        return lambda params: t.joint_loss(params, st.target_v, b, tiny.hyper, NO_POISON)[1][0][name]
+
+    g_q = jax.grad(term("q"))(p)
+    assert _zero(g_q["enc_l"]), "the local encoder must get no gradient from L_Q"
+    assert not _zero(g_q["enc_g"]), "the global encoder must get gradient from L_Q"
+    assert _zero(g_q["club"])
+    zg = t.joint_loss(p, st.target_v, b, tiny.hyper, NO_POISON)[1][1]
+
+    def actor(params):
+        l_pi, l_v = t.actor_losses(params["policy"], params["v"], params, b, zg, NO_POISON)
+        return l_pi + l_v
+
+    g_a = jax.grad(actor)(p)
+    assert _zero(g_a["enc_l"]) and _zero(g_a["enc_g"]), "no encoder gradient from L_V or L_pi"
+    g_all = jax.grad(lambda params: t.joint_loss(params, st.target_v, b, tiny.hyper, NO_POISON)[0])(p)
+    assert _zero(g_all["club"]), "vCLUB parameters must change only through their own loss"
+    assert not _zero(g_all["enc_l"]) and not _zero(g_all["dec"])
+    g_club = jax.grad(lambda gp: t.club_loss(gp, t.encode(p, b)))(p["club"])
+    assert not _zero(g_club)
+    assert _zero(jax.grad(lambda params: t.club_loss(p["club"], t.encode(params, b)))(p)), \
+        "L_vCLUB trains g on stop-gradient inputs"
+
+
+def test_club_params_change_after_one_step(tiny):
+    new, _ = tiny.update(tiny.state, tiny.hyper, jax.random.PRNGKey(3))
+    for name in ("club", "enc_g", "enc_l", "dec", "q1", "q2", "v", "policy"):
+        diffs = jax.tree.map(lambda a, b: jnp.max(jnp.abs(a - b)), new.params[name], tiny.state.params[name])
+        assert max(float(d) for d in jax.tree.leaves(diffs)) > 0, name
+    assert int(new.grad_steps) == 1
+
+
+def test_kl_local_uses_stored_predecessor(tiny):
+    t, st, b = tiny.trainer, tiny.state, _batch(tiny, seed=5)
+    aux = t.joint_loss(st.params, st.target_v, b, tiny.hyper, NO_POISON)[1][0]
+    c = transition_context(b.ctx, t.use_next_obs)
+    mu, var = t.nets.enc_l.apply(st.params["enc_l"], c)
+    mu_p, var_p = t.nets.enc_l.apply(st.params["enc_l"], np.asarray(b.ctx.prev_context))
+    mu, var, mu_p, var_p = (np.asarray(x, np.float64) for x in (mu, var, mu_p, var_p))
+    by_hand = 0.5 * np.sum(np.log(var_p / var) + (var + (mu - mu_p) ** 2) / var_p - 1.0)
+    np.testing.assert_allclose(aux["kl_l"], by_hand, rtol=1e-4)
+    # Episode starts have a zero predecessor, so their prior is q_l(.|0).
+    first = np.asarray(b.ctx.is_first) > 0
+    assert first.any()
+    np.testing.assert_array_equal(np.asarray(b.ctx.prev_context)[first], 0.0)
+    assert float(jnp.sum(kl_normal(mu, var, mu_p, var_p))) > 0
+
+
+def test_evaluation_explores_with_prior_then_adapts_with_posterior(tiny):
+    t, st = tiny.trainer, tiny.state
+    res = jax.jit(t.evaluate)(st.params, st.test_tasks, jax.random.PRNGKey(7))
+    E, L = tiny.cfg.exploration_episodes, tiny.cfg.latent_dim
+    n = tiny.cfg.num_test_tasks
+    np.testing.assert_array_equal(res["explore_zg_mu"], np.zeros((n, E, L)))
+    np.testing.assert_array_equal(res["explore_zg_var"], np.ones((n, E, L)))
+    for i in range(n):
+        ctx = transition_context(jax.tree.map(lambda x: x[i], res["explore_transitions"]), t.use_next_obs)
+        mu_n, var_n = t.nets.enc_g.apply(st.params["enc_g"], ctx.reshape(-1, ctx.shape[-1]))
+        mu, var = product_of_gaussians(mu_n, var_n)
+        np.testing.assert_allclose(res["adapt_zg_mu"][i], mu, rtol=1e-4, atol=1e-6)
+        np.testing.assert_allclose(res["adapt_zg_var"][i], var, rtol=1e-4)
+    assert res["adapt_return"].shape == (n,) and res["explore_return"].shape == (n, E)
+    np.testing.assert_allclose(res["adapt_return"], np.asarray(res["adapt_transitions"].reward).sum(-1), rtol=1e-5)
