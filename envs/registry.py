@@ -10,6 +10,13 @@ from envs.base import MetaEnv
 _ENVS: dict[str, str] = {
     "point-robot": "envs.point_robot:PointRobot",
     "sparse-point-robot": "envs.point_robot:SparsePointRobot",
+    "cheetah-vel": "envs.cheetah:CheetahVel",
+    "cheetah-dir": "envs.cheetah:CheetahDir",
+    "cheetah-vel-sparse": "envs.cheetah:CheetahVelSparse",
+    "ant-dir": "envs.ant:AntDir",
+    "humanoid-dir": "envs.humanoid:HumanoidDir",
+    "hopper-rand-params": "envs.rand_params:HopperRandParams",
+    "walker-rand-params": "envs.rand_params:WalkerRandParams",
 }
 
 

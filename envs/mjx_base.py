@@ -1,0 +1,216 @@
+"""Shared MJX machinery for the MuJoCo meta-tasks (SPEC section 5).
+
+Every robot loads its MJCF from brax's assets, applies one set of solver
+options (`SolverOptions`), and steps with MJX's JAX implementation. The
+physics state carried in `EnvState.physics` is the full `mjx.Data`, so the
+solver's warm start survives between control steps exactly as in native
+MuJoCo, which the parity tests rely on.
+
+Subclasses set the MJCF, the frame count, the reset noise and three hooks:
+`_obs`, `_reward_and_done` and, where a task changes the physics,
+`task_model` / `task_mj_model`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+
+import brax
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+from envs.base import EnvState, MetaEnv
+
+
+def asset_path(xml: str) -> str:
+    """The MJCF file `xml` that ships with brax (SPEC section 5)."""
+    return os.path.join(os.path.dirname(brax.__file__), "envs", "assets", xml)
+
+
+@dataclasses.dataclass(frozen=True)
+class SolverOptions:
+    """Constraint-solver settings applied on top of the MJCF's <option>.
+
+    A field left as None keeps the MJCF's value. See envs/README.md for how
+    the defaults were chosen (speed against parity with native MuJoCo).
+    """
+
+    solver: int | None = int(mujoco.mjtSolver.mjSOL_NEWTON)
+    iterations: int | None = 1
+    ls_iterations: int | None = 8
+    eulerdamp: bool | None = False
+
+    def apply(self, m: mujoco.MjModel) -> None:
+        if self.solver is not None:
+            m.opt.solver = self.solver
+        if self.iterations is not None:
+            m.opt.iterations = self.iterations
+        if self.ls_iterations is not None:
+            m.opt.ls_iterations = self.ls_iterations
+        if self.eulerdamp is not None:
+            bit = int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP)
+            if self.eulerdamp:
+                m.opt.disableflags &= ~bit
+            else:
+                m.opt.disableflags |= bit
+
+
+DEFAULT_SOLVER = SolverOptions()
+# brax's MJCF options untouched (Newton, the file's iterations, MuJoCo's default 50 line-search steps).
+XML_SOLVER = SolverOptions(solver=None, iterations=None, ls_iterations=None, eulerdamp=None)
+
+
+def load_mj_model(xml: str, solver: SolverOptions = DEFAULT_SOLVER) -> mujoco.MjModel:
+    m = mujoco.MjModel.from_xml_path(asset_path(xml))
+    solver.apply(m)
+    return m
+
+
+def body_id(m: mujoco.MjModel, name: str) -> int:
+    return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
+
+
+def _like(new, old):
+    """Cast `new`'s leaves to `old`'s dtypes, so step's output type equals reset's.
+
+    With x64 on, MJX's collision returns int64 contact indices where freshly
+    made data has int32; a scan carry must not change type.
+    """
+    return jax.tree.map(lambda n, o: n.astype(o.dtype) if n.dtype != o.dtype else n, new, old)
+
+
+class MjxEnv(MetaEnv):
+    """A MuJoCo robot on MJX, stepped `n_frames` physics steps per control step.
+
+    Reset noise: qpos = init_qpos + U(-qpos_noise, qpos_noise); qvel is
+    qvel_noise * N(0, 1) if `qvel_noise_normal`, else U(-qvel_noise, qvel_noise).
+    """
+
+    xml: str
+    n_frames: int
+    qpos_noise: float
+    qvel_noise: float
+    qvel_noise_normal: bool = False
+    # the robot's root body; its position feeds rewards, observations and plots
+    torso: str = "torso"
+
+    def __init__(self, solver: SolverOptions = DEFAULT_SOLVER):
+        self.solver = solver
+        self.mj_model = load_mj_model(self.xml, solver)
+        self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
+        self.timestep = float(self.mj_model.opt.timestep)
+        self.dt = self.timestep * self.n_frames
+        self.torso_id = body_id(self.mj_model, self.torso)
+        self.init_qpos = jnp.asarray(self._init_qpos(self.mj_model))
+        lo, hi = self.mj_model.actuator_ctrlrange.T
+        self._ctrl_lo, self._ctrl_hi = jnp.asarray(lo), jnp.asarray(hi)
+        # fresh data built once: make_data reads model fields with numpy, which a
+        # vmapped (per-task) model cannot offer.
+        self._data0 = mjx.make_data(self.mjx_model, impl="jax")
+        assert self.mj_model.nu == self.action_size, (self.name, self.mj_model.nu)
+
+    # ---- hooks -------------------------------------------------------------
+    def _init_qpos(self, m: mujoco.MjModel) -> np.ndarray:
+        return m.qpos0.copy()
+
+    def task_model(self, task) -> mjx.Model:
+        """The mjx.Model a task runs on; the shared model unless the task changes the physics."""
+        del task
+        return self.mjx_model
+
+    def task_mj_model(self, task) -> mujoco.MjModel:
+        """The host model of one (unbatched) task, for native-MuJoCo references."""
+        del task
+        return self.mj_model
+
+    def _post_step(self, model: mjx.Model, data: mjx.Data) -> mjx.Data:
+        """Quantities the observation needs beyond mjx.step (e.g. cfrc_ext)."""
+        del model
+        return data
+
+    def _obs(self, data: mjx.Data, task) -> jax.Array:
+        raise NotImplementedError
+
+    def _reward_and_done(self, data0: mjx.Data, data: mjx.Data, action, task):
+        """(reward, terminated) for the control step data0 -> data; action is clipped to [-1, 1]."""
+        raise NotImplementedError
+
+    # ---- MetaEnv -----------------------------------------------------------
+    def ctrl(self, action: jax.Array) -> jax.Array:
+        """Rescale a clipped action from [-1, 1] to the actuators' ctrl range."""
+        a = jnp.clip(action, -1.0, 1.0)
+        return self._ctrl_lo + 0.5 * (a + 1.0) * (self._ctrl_hi - self._ctrl_lo)
+
+    def init_state(self, key: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """Initial (qpos, qvel) with gym's reset noise."""
+        k_pos, k_vel = jax.random.split(key)
+        m = self.mj_model
+        qpos = self.init_qpos + jax.random.uniform(
+            k_pos, (m.nq,), minval=-self.qpos_noise, maxval=self.qpos_noise
+        )
+        if self.qvel_noise_normal:
+            qvel = self.qvel_noise * jax.random.normal(k_vel, (m.nv,))
+        else:
+            qvel = jax.random.uniform(k_vel, (m.nv,), minval=-self.qvel_noise, maxval=self.qvel_noise)
+        return qpos, qvel
+
+    def reset_to(self, qpos: jax.Array, qvel: jax.Array, task) -> EnvState:
+        """An episode of `task` starting from (qpos, qvel)."""
+        model = self.task_model(task)
+        data = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype), qvel=qvel.astype(self._data0.qvel.dtype))
+        data = self._post_step(model, mjx.forward(model, data))
+        zero = jnp.zeros((), self._data0.qpos.dtype)
+        return EnvState(
+            obs=self._obs(data, task),
+            reward=zero,
+            terminated=jnp.zeros((), bool),
+            physics=data,
+        )
+
+    def reset(self, key, task):
+        qpos, qvel = self.init_state(key)
+        return self.reset_to(qpos, qvel, task)
+
+    def physics_step(self, model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
+        """`n_frames` raw mjx.step calls at a fixed ctrl (the throughput floor)."""
+        data = data.replace(ctrl=ctrl)
+        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx.step(model, d), data)
+
+    def step(self, state, action, task):
+        model = self.task_model(task)
+        action = jnp.clip(action, -1.0, 1.0)
+        data0 = state.physics
+        data = self._post_step(model, self.physics_step(model, data0, self.ctrl(action)))
+        reward, terminated = self._reward_and_done(data0, data, action, task)
+        new = EnvState(
+            obs=self._obs(data, task),
+            reward=jnp.asarray(reward, state.reward.dtype),
+            terminated=jnp.asarray(terminated, bool),
+            physics=data,
+        )
+        return _like(new, state)
+
+    def task_position(self, state):
+        return state.physics.xpos[self.torso_id, :2]
+
+
+class PlanarMjxEnv(MjxEnv):
+    """Robots in the x-z plane (cheetah, hopper, walker): plots show (x, z)."""
+
+    def task_position(self, state):
+        return state.physics.xpos[self.torso_id, jnp.array([0, 2])]
+
+
+def fixed_task_banks(env, bank, num_train: int, num_test: int):
+    """The fixed task set as both the training and the test bank (SPEC section 4: test = train)."""
+    n = int(np.shape(jax.tree.leaves(bank)[0])[0])
+    if num_train != n or num_test != n:
+        raise ValueError(
+            f"{env.name} has exactly {n} fixed tasks (test = train): "
+            f"set num_train_tasks={n} and num_test_tasks={n} (got {num_train} and {num_test})"
+        )
+    return bank, bank
