@@ -97,6 +97,12 @@ class RandParams(PlanarMjxEnv):
             )
             for k, (field, base) in zip(keys, SCALED_FIELDS.items())
         }
+        return self.tasks_from_scales(scale)
+
+    def tasks_from_scales(self, scale: dict) -> RandParamsTask:
+        """A bank from per-task multipliers, field -> [task, *field shape]; runs on the host."""
+        scale = {f: np.asarray(s) for f, s in scale.items()}
+        n = len(scale["body_mass"])
         models = []
         for i in range(n):
             mx = mjx.put_model(self.build_mj_model({f: s[i] for f, s in scale.items()}), impl="jax")

@@ -103,7 +103,10 @@ def train(args, argv) -> int:
 
     if args.out is None:
         raise ConfigError("out: --out DIR is required")
-    env = make_env(args.env)
+    try:
+        env = make_env(args.env)
+    except ValueError as e:
+        raise ConfigError(str(e)) from None
     overrides = parse_overrides(args.sets, args.epochs)
     cfg = make_config(args.env, args.algo, args.preset, overrides, episode_length=env.episode_length)
     specs = make_specs(parse_seeds(args.seeds), parse_sweep(args.sweeps))
