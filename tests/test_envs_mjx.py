@@ -268,7 +268,7 @@ def test_sizes_dt_and_flags(name):
     assert (env.obs_size, env.action_size, env.episode_length) == (obs_size, action_size, horizon)
     assert env.mj_model.nu == action_size
     assert env.use_next_obs_in_context == name.endswith("rand-params")
-    assert env.fixed_tasks == name in ("cheetah-dir", "ant-dir")
+    assert env.fixed_tasks == (name in ("cheetah-dir", "ant-dir"))
     assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
 
 
@@ -407,10 +407,13 @@ def test_parity_float32(rollouts, name):
 @pytest.mark.parametrize("name", ["cheetah-vel", "cheetah-dir", "cheetah-vel-sparse", "ant-dir", "humanoid-dir"])
 def test_tasks_change_rewards_not_dynamics(rollouts, name):
     env, _, bank, _, _, _ = rollouts(name)
-    a, b = rollouts.run(name, task=take_task(bank, 0)), rollouts.run(name, task=take_task(bank, 1))
+    t0, t1 = take_task(bank, 0), take_task(bank, 1)
+    if name == "cheetah-vel-sparse":  # from rest, only a target near 0 pays the sparse bonus
+        t0, t1 = t0.replace(velocity=jnp.float32(0.0)), t1.replace(velocity=jnp.float32(3.0))
+    a, b = rollouts.run(name, task=t0), rollouts.run(name, task=t1)
     np.testing.assert_array_equal(a["qpos"], b["qpos"])
     assert np.max(np.abs(a["reward"][1:] - b["reward"][1:])) > 1e-2
-    again = rollouts.run(name, task=take_task(bank, 0))
+    again = rollouts.run(name, task=t0)
     for k in a:
         np.testing.assert_array_equal(a[k], again[k])
 
