@@ -367,15 +367,15 @@ def validate(cfg: Config, env: Any) -> None:
         if cfg.num_train_tasks != n or cfg.num_test_tasks != n:
             bad("num_train_tasks", f"{cfg.env} has exactly {n} tasks (test = train); set num_train_tasks=num_test_tasks={n}")
     H = env.episode_length
-    # The context buffer holds a task's most recent prior data (or its initial data):
-    # a context batch must fit inside what one collection writes.
-    ctx_rows = min(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
+    # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
+    ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
-        bad("context_batch", f"{cfg.context_batch} is larger than the context buffer's {ctx_rows} rows "
-            f"(prior_steps and initial_steps, in whole episodes of {H} steps)")
-    if cfg.batch_size > slots(cfg.initial_steps, H) * H:
-        bad("batch_size", f"{cfg.batch_size} is larger than the {slots(cfg.initial_steps, H) * H} rows "
-            "each task's RL buffer holds after initial_steps")
+        bad("context_batch", f"{cfg.context_batch} is larger than the context buffer's {ctx_rows} rows per task "
+            f"(initial_steps or prior_steps, in whole episodes of {H} steps)")
+    p, q, i = (slots(x, H) for x in (cfg.prior_steps, cfg.posterior_steps, cfg.initial_steps))
+    rl_rows = i * H + cfg.epochs * cfg.tasks_per_epoch * (p + q) * H
+    if cfg.batch_size > rl_rows:
+        bad("batch_size", f"{cfg.batch_size} is larger than the {rl_rows} rows a task's RL buffer can hold")
     if cfg.mi_negatives == "other_tasks" and cfg.meta_batch < 2:
         bad("mi_negatives", "other_tasks needs meta_batch >= 2")
     if cfg.debug_nan_loss not in LOSS_NAMES:
