@@ -221,15 +221,15 @@ PAPER: dict[str, dict[str, Any]] = {
 # The `cpu` preset keeps the paper's algorithm and loss settings and shrinks only
 # size fields (widths, batches, gradient steps, epochs) so the demo fits a 2-core CPU.
 CPU_SIZES: dict[str, Any] = dict(
-    encoder_hidden=(32, 32),
-    decoder_hidden=(32, 32),
-    rl_hidden=(64, 64),
+    encoder_hidden=(64, 64),
+    decoder_hidden=(64, 64),
+    rl_hidden=(128, 128, 128),  # three layers, as the paper's: two-layer critics learned far slower here
     batch_size=64,
     context_batch=32,
     meta_batch=4,
     grad_steps_per_epoch=500,
 )
-CPU_EPOCHS: dict[str, int] = {"point-robot": 60, "sparse-point-robot": 60}
+CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100}
 
 TINY_SIZES: dict[str, Any] = dict(
     encoder_hidden=(16, 16),
