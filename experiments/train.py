@@ -2,9 +2,14 @@
 
     python -m experiments.train --env point-robot --algo globex --seeds 0 --epochs N --out runs/NAME \
         [--preset paper|cpu|tiny] [--set field=value ...] [--sweep field=v1,v2 ...]
+    python -m experiments.train --resume runs/NAME
 
-Seeds and sweep values run as one vmapped program. Writes config.json,
-metrics.jsonl, metrics.csv, TensorBoard events, summary.json and PNG plots to --out.
+Seeds and sweep values run as one vmapped program. Writes config.json, checkpoints/, metrics.jsonl,
+metrics.csv, TensorBoard events, summary.json and PNG plots to --out. SIGINT or SIGTERM stops the run
+after the epoch in flight, with a checkpoint that --resume continues from.
+
+Exit status: 0 finished (or stopped by --stop-after); 2 bad input or an unusable checkpoint; 3 a non-finite
+loss or parameter; 128 + the signal's number when stopped by SIGINT or SIGTERM.
 """
 
 from __future__ import annotations
@@ -14,20 +19,24 @@ import json
 import os
 import platform
 import shutil
+import signal
 import sys
 import time
 from importlib import metadata
 
-from globex_jax.config import PRESETS, ConfigError, coerce_value, make_config
+from globex_jax.config import PRESETS, Config, ConfigError, coerce_value, make_config
+
+# Used when a flag is not given; kept apart from argparse so that --resume can tell a given flag from a default.
+DEFAULTS = dict(env="point-robot", algo="globex", preset="paper", seeds="0")
 
 
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="point-robot", help="environment name (see envs/registry.py)")
-    p.add_argument("--algo", default="globex", help="globex or pearl")
-    p.add_argument("--preset", default="paper", help=f"one of {', '.join(PRESETS)}")
-    p.add_argument("--seeds", default="0", help="comma-separated seeds, run as one vmapped program")
+    p.add_argument("--env", help=f"environment name (see envs/registry.py); default {DEFAULTS['env']}")
+    p.add_argument("--algo", help=f"globex or pearl; default {DEFAULTS['algo']}")
+    p.add_argument("--preset", help=f"one of {', '.join(PRESETS)}; default {DEFAULTS['preset']}")
+    p.add_argument("--seeds", help=f"comma-separated seeds, run as one vmapped program; default {DEFAULTS['seeds']}")
     p.add_argument("--epochs", type=str, default=None, help="number of epochs (overrides the preset)")
     p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
@@ -35,12 +44,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="FIELD=V1,V2",
                    help="vmap over values of a traced field, crossed with the seeds; repeatable")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
+    p.add_argument("--resume", metavar="DIR", default=None,
+                   help="continue the run in DIR from its latest checkpoint, with its saved config")
+    p.add_argument("--stop-after", dest="stop_after", metavar="EPOCH", default=None,
+                   help="checkpoint and stop after this epoch (for jobs with a time limit); --resume continues")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no results table")
     return p
-
-
-class UsageError(Exception):
-    pass
 
 
 def parse_overrides(sets: list[str], epochs: str | None) -> dict:
@@ -58,6 +67,18 @@ def parse_overrides(sets: list[str], epochs: str | None) -> dict:
     return out
 
 
+def parse_stop_after(text: str | None) -> int | None:
+    if text is None:
+        return None
+    try:
+        epoch = int(text)
+    except ValueError:
+        raise ConfigError(f"stop-after: expected a positive epoch number, got {text!r}") from None
+    if epoch <= 0:
+        raise ConfigError(f"stop-after: expected a positive epoch number, got {text!r}")
+    return epoch
+
+
 def versions() -> dict:
     vs = {"python": platform.python_version()}
     for pkg in ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "orbax-checkpoint", "mujoco", "mujoco-mjx", "brax"):
@@ -71,9 +92,97 @@ def versions() -> dict:
 def prepare_out_dir(out: str, overwrite: bool) -> None:
     if os.path.exists(out) and os.listdir(out):
         if not overwrite:
-            raise ConfigError(f"out: {out} already exists; pass --overwrite to replace it")
+            raise ConfigError(f"out: {out} already exists; pass --resume {out} to continue it or --overwrite "
+                              "to replace it")
         shutil.rmtree(out)
     os.makedirs(out, exist_ok=True)
+
+
+def load_run(run_dir: str):
+    """The saved config, preset and runs of `run_dir`, for --resume."""
+    from globex_jax.run import RunSpec
+
+    path = os.path.join(run_dir, "config.json")
+    if not os.path.isdir(run_dir):
+        raise ConfigError(f"resume: {run_dir} is not a directory")
+    try:
+        with open(path) as f:
+            saved = json.load(f)
+        cfg = Config.from_dict(saved["config"])
+        specs = [RunSpec(int(r["seed"]), tuple((k, float(v)) for k, v in r.items() if k != "seed"))
+                 for r in saved["runs"]]
+        preset = saved["preset"]
+    except FileNotFoundError:
+        raise ConfigError(f"resume: {path} not found; --resume needs a run directory written by this program") from None
+    except json.JSONDecodeError as e:
+        raise ConfigError(f"resume: {path} is not valid JSON ({e})") from None
+    except (KeyError, TypeError, ValueError) as e:
+        if isinstance(e, ConfigError):
+            raise
+        raise ConfigError(f"resume: {path} is damaged ({type(e).__name__}: {e})") from None
+    return cfg, preset, specs
+
+
+def refuse_conflicts(args, run_dir: str, cfg: Config, preset: str, specs) -> None:
+    """A resumed run keeps its saved config: a flag that would change it is refused, naming the field."""
+    from globex_jax.run import parse_seeds, parse_sweep
+
+    def conflict(field: str, given: str, saved) -> None:
+        raise ConfigError(f"{field}: {given} conflicts with the saved config of {run_dir} ({field}={saved!r}); "
+                          "a resumed run keeps its config")
+
+    if args.overwrite:
+        raise ConfigError("overwrite: --resume continues a run and --overwrite replaces it; pass only one")
+    if args.out is not None and os.path.abspath(args.out) != os.path.abspath(run_dir):
+        conflict("out", f"--out {args.out}", run_dir)
+    for field in ("env", "algo"):
+        given = getattr(args, field)
+        if given is not None and given != getattr(cfg, field):
+            conflict(field, f"--{field} {given}", getattr(cfg, field))
+    if args.preset is not None and args.preset != preset:
+        conflict("preset", f"--preset {args.preset}", preset)
+    saved_seeds = sorted({s.seed for s in specs})
+    if args.seeds is not None and sorted(parse_seeds(args.seeds)) != saved_seeds:
+        conflict("seeds", f"--seeds {args.seeds}", saved_seeds)
+    saved_sweep = {k: sorted({dict(s.swept)[k] for s in specs}) for k, _ in specs[0].swept}
+    if args.sweeps and {k: sorted(set(v)) for k, v in parse_sweep(args.sweeps).items()} != saved_sweep:
+        conflict("sweep", " ".join(f"--sweep {s}" for s in args.sweeps), saved_sweep)
+    for field, value in parse_overrides(args.sets, args.epochs).items():
+        if value != getattr(cfg, field):
+            flag = f"--epochs {args.epochs}" if field == "epochs" and args.epochs is not None else f"--set {field}"
+            conflict(field, flag, getattr(cfg, field))
+
+
+class StopSignal:
+    """SIGINT and SIGTERM ask the loop to stop after the epoch in flight.
+
+    The compiled epoch donates its state, so there is nothing to save until it returns. The first signal
+    restores the previous handlers, so a second one acts at once; the checkpoints on disk stay complete.
+    """
+
+    SIGNALS = (signal.SIGINT, signal.SIGTERM)
+
+    def __init__(self):
+        self.signum: int | None = None
+        self._previous = {}
+
+    def __enter__(self) -> StopSignal:
+        self._previous = {s: signal.signal(s, self._handle) for s in self.SIGNALS}
+        return self
+
+    def _handle(self, signum, frame) -> None:
+        self.signum = signum
+        self._restore()
+        print(f"{signal.Signals(signum).name}: stopping after the epoch in flight; send it again to stop now",
+              file=sys.stderr)
+
+    def _restore(self) -> None:
+        for s, handler in self._previous.items():
+            signal.signal(s, handler)
+        self._previous = {}
+
+    def __exit__(self, *exc) -> None:
+        self._restore()
 
 
 def results_table(summary: dict) -> str:
@@ -97,92 +206,169 @@ def main(argv: list[str] | None = None) -> int:
         return 2
 
 
-def train(args, argv) -> int:
+def _make_env(name: str):
     from envs.registry import make_env
-    from globex_jax.run import Experiment, NonFiniteError, make_specs, parse_seeds, parse_sweep
 
-    if args.out is None:
-        raise ConfigError("out: --out DIR is required")
     try:
-        env = make_env(args.env)
+        return make_env(name)
     except ValueError as e:
         raise ConfigError(str(e)) from None
-    overrides = parse_overrides(args.sets, args.epochs)
-    cfg = make_config(args.env, args.algo, args.preset, overrides, episode_length=env.episode_length)
-    specs = make_specs(parse_seeds(args.seeds), parse_sweep(args.sweeps))
-    exp = Experiment(cfg, specs, env)  # validates before anything compiles
-    prepare_out_dir(args.out, args.overwrite)
+
+
+def setup(args):
+    """Everything from the flags (or the saved run) to a validated Experiment; writes nothing."""
+    from globex_jax.run import Experiment, make_specs, parse_seeds, parse_sweep
+
+    if args.resume is not None:
+        out = args.resume
+        cfg, preset, specs = load_run(out)
+        refuse_conflicts(args, out, cfg, preset, specs)
+        env = _make_env(cfg.env)
+    else:
+        if args.out is None:
+            raise ConfigError("out: --out DIR is required")
+        out, preset = args.out, args.preset or DEFAULTS["preset"]
+        env = _make_env(args.env or DEFAULTS["env"])
+        overrides = parse_overrides(args.sets, args.epochs)
+        cfg = make_config(env.name, args.algo or DEFAULTS["algo"], preset, overrides,
+                          episode_length=env.episode_length)
+        specs = make_specs(parse_seeds(args.seeds or DEFAULTS["seeds"]), parse_sweep(args.sweeps))
+    return Experiment(cfg, specs, env), out, preset  # the Experiment validates before anything compiles
+
+
+def train(args, argv) -> int:
+    exp, out, preset = setup(args)
+    stop_after = parse_stop_after(args.stop_after)
+    cfg, specs = exp.cfg, exp.specs
     swept = [k for k, _ in specs[0].swept]
+    record = dict(config=cfg.to_dict(), runs=[s.as_dict() for s in specs])
 
     import jax
+
+    from globex_jax.checkpoint import Checkpoints
+
+    if args.resume is None:
+        prepare_out_dir(out, args.overwrite)
+        with open(os.path.join(out, "config.json"), "w") as f:
+            json.dump(dict(record, preset=preset, seeds=list(dict.fromkeys(s.seed for s in specs)),
+                           sweep={k: sorted({dict(s.swept)[k] for s in specs}) for k in swept},
+                           command=["python", "-m", "experiments.train", *argv], versions=versions(),
+                           device=str(jax.devices()[0].device_kind)), f, indent=2)
+    ckpt = Checkpoints(out, cfg.max_to_keep)
+    try:
+        return run_epochs(args, exp, out, preset, ckpt, record, stop_after)
+    finally:
+        ckpt.close()
+
+
+def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after: int | None) -> int:
+    """Start or restore, run the remaining epochs with checkpoints, then write the summary and plots."""
+    import jax
+    import numpy as np
     from tqdm import tqdm
 
-    from experiments import plots
-    from globex_jax.logging import MetricsLog
+    from globex_jax.logging import MetricsLog, keep_rows_through
+    from globex_jax.run import NonFiniteError
 
-    with open(os.path.join(args.out, "config.json"), "w") as f:
-        json.dump(dict(config=cfg.to_dict(), preset=args.preset, seeds=[s.seed for s in specs[: len(set(
-            s.seed for s in specs))]], sweep={k: sorted({dict(s.swept)[k] for s in specs}) for k in swept},
-            runs=[s.as_dict() for s in specs], command=["python", "-m", "experiments.train", *argv],
-            versions=versions(), device=str(jax.devices()[0].device_kind)), f, indent=2)
-
+    cfg = exp.cfg
     t_start = time.perf_counter()
-    states = exp.init_state()
+    if args.resume is not None:
+        states, meta = ckpt.restore_latest(exp.abstract_state, record)
+        start, wall_before = meta["epoch"], meta["wall_s"]
+        if stop_after is not None and stop_after <= start:
+            raise ConfigError(f"stop-after: epoch {stop_after} is already done ({out} is at epoch {start})")
+        rows_all = keep_rows_through(out, start)
+        # TensorBoard discards the earlier events from the first env step this process logs again.
+        purge_step = int(np.max(jax.device_get(states.env_steps))) + 1
+        print(f"resumed {out} from epoch {start} of {cfg.epochs} ({ckpt.path(start)})", file=sys.stderr)
+    else:
+        states, start, wall_before, rows_all, purge_step = exp.init_state(), 0, 0.0, [], None
     jax.block_until_ready(states)
     init_s = time.perf_counter() - t_start
-    compile_s = exp.compile(states)
-    log = MetricsLog(args.out)
-    bar = tqdm(total=cfg.epochs, desc=f"{cfg.algo}/{cfg.env}", disable=args.quiet, unit="epoch")
-    epoch_times = []
-    rows_all = []
+    compile_s = exp.compile(states) if start < cfg.epochs else 0.0
+    log = MetricsLog(out, purge_step)
+    bar = tqdm(total=cfg.epochs, initial=start, desc=f"{cfg.algo}/{cfg.env}", disable=args.quiet,
+               bar_format="{desc}: epoch {n_fmt}/{total_fmt} |{bar:20}| [{elapsed}, ETA {remaining}{postfix}]")
+    resume_hint = f"resume with: python -m experiments.train --resume {out}"
+    epoch_times: list[float] = []
     t_loop = time.perf_counter()
+    done = start
     try:
-        for e in range(cfg.epochs):
-            t0 = time.perf_counter()
-            states, metrics = exp.epoch(states, e)
-            epoch_times.append(time.perf_counter() - t0)
-            exp.check_finite(metrics, e)
-            rows = exp.rows(metrics, e, time.perf_counter() - t_start)
-            log.write(rows)
-            rows_all.extend(rows)
-            bar.update(1)
-            if rows:
-                bar.set_postfix(env_steps=rows[0]["env_steps"], adapt_return=f"{rows[0]['adapt_return']:.2f}")
+        with StopSignal() as stop:
+            for e in range(start, cfg.epochs):
+                t0 = time.perf_counter()
+                states, metrics = exp.epoch(states, e)
+                epoch_times.append(time.perf_counter() - t0)
+                exp.check_finite(metrics, e)  # before anything of this epoch is logged or saved
+                wall_s = wall_before + time.perf_counter() - t_start
+                rows = exp.rows(metrics, e, wall_s)
+                log.write(rows)
+                rows_all.extend(rows)
+                done = e + 1
+                stopping = stop.signum is not None or done == stop_after
+                if done % cfg.checkpoint_every == 0 or done == cfg.epochs or stopping:
+                    ckpt.save(done, states, dict(record, wall_s=wall_s))
+                latest = rows_all[-1]["adapt_return"] if rows_all else float("nan")
+                bar.set_postfix_str(f"env steps {int(metrics['env_steps'][0])}, adapt_return {latest:.2f}",
+                                    refresh=False)
+                bar.update(1)
+                if stopping:
+                    break
     except NonFiniteError as err:
+        good = ckpt.epochs()
+        kept = (f"the last good checkpoint is epoch {good[-1]} ({ckpt.path(good[-1])})" if good
+                else "no checkpoint was written before it")
+        print(f"error: {err}; {kept}", file=sys.stderr)
+        return 3
+    except KeyboardInterrupt:  # a second SIGINT: stop now, from the last complete checkpoint
+        good = ckpt.epochs()
+        print(f"interrupted in epoch {done + 1}; "
+              + (f"{resume_hint} (from epoch {good[-1]})" if good else "no checkpoint was written"),
+              file=sys.stderr)
+        return 128 + signal.SIGINT
+    finally:
         bar.close()
         log.close()
-        print(f"error: {err}", file=sys.stderr)
-        return 3
-    bar.close()
-    log.close()
+    if done < cfg.epochs:
+        why = signal.Signals(stop.signum).name if stop.signum is not None else "--stop-after"
+        print(f"stopped after epoch {done} of {cfg.epochs} ({why}), checkpoint saved; {resume_hint}",
+              file=sys.stderr)
+        return 128 + stop.signum if stop.signum is not None else 0
 
-    traj = None
-    if env.name in ("point-robot", "sparse-point-robot"):
-        traj = exp.trajectories(states)
-    plot_paths = plots.write_plots(args.out, rows_all, swept, env.name, cfg.algo, traj)
+    summary = write_summary(exp, out, preset, states, rows_all, dict(
+        resumed_from_epoch=start if args.resume is not None else None, epochs_run=len(epoch_times),
+        init_s=round(init_s, 2), compile_s=round(compile_s, 2),
+        epoch_s=round(float(np.mean(epoch_times[1:] or epoch_times)), 3) if epoch_times else None,
+        train_loop_s=round(time.perf_counter() - t_loop, 2),
+        wall_s=round(wall_before + time.perf_counter() - t_start, 2)))
+    if not args.quiet:
+        print(results_table(summary))
+        epoch_s = f"{summary['epoch_s']:.2f} s/epoch" if epoch_times else "no epochs left to run"
+        print(f"compile {compile_s:.1f} s, {epoch_s}, wall {summary['wall_s']:.0f} s; outputs in {out}")
+    return 0
 
+
+def write_summary(exp, out: str, preset: str, states, rows_all: list[dict], timing: dict) -> dict:
+    """summary.json and the plots of a finished run, from every metrics row (earlier processes' too)."""
+    from experiments import plots
+
+    cfg, specs = exp.cfg, exp.specs
+    swept = [k for k, _ in specs[0].swept]
+    traj = exp.trajectories(states) if cfg.env in ("point-robot", "sparse-point-robot") else None
+    plot_paths = plots.write_plots(out, rows_all, swept, cfg.env, cfg.algo, traj)
     runs = []
-    for r, spec in enumerate(specs):
+    for spec in specs:
         mine = [row for row in rows_all if row["seed"] == spec.seed
                 and all(row[k] == v for k, v in spec.swept)]
         last10 = [row["adapt_return"] for row in mine[-10:]]
         runs.append(dict(spec.as_dict(), final_adapt_return=mine[-1]["adapt_return"],
                          final_performance=sum(last10) / len(last10), env_steps=mine[-1]["env_steps"],
                          epochs=mine[-1]["epoch"], evictions=mine[-1]["evictions"]))
-    steady = epoch_times[1:] or epoch_times
-    summary = dict(
-        env=cfg.env, algo=cfg.algo, preset=args.preset, swept_fields=swept, runs=runs,
-        init_s=round(init_s, 2), compile_s=round(compile_s, 2),
-        epoch_s=round(sum(steady) / len(steady), 3), train_loop_s=round(time.perf_counter() - t_loop, 2),
-        wall_s=round(time.perf_counter() - t_start, 2), plots=[os.path.basename(p) for p in plot_paths],
-    )
-    with open(os.path.join(args.out, "summary.json"), "w") as f:
+    summary = dict(env=cfg.env, algo=cfg.algo, preset=preset, swept_fields=swept, runs=runs, **timing,
+                   plots=[os.path.basename(p) for p in plot_paths])
+    with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)
-    if not args.quiet:
-        print(results_table(summary))
-        print(f"compile {compile_s:.1f} s, {summary['epoch_s']:.2f} s/epoch, wall {summary['wall_s']:.0f} s; "
-              f"outputs in {args.out}")
-    return 0
+    return summary
 
 
 if __name__ == "__main__":

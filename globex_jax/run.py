@@ -84,6 +84,12 @@ def make_specs(seeds: list[int], sweep: dict[str, list[float]]) -> list[RunSpec]
     return [RunSpec(seed, tuple(zip(fields, combo))) for combo in combos for seed in seeds]
 
 
+def _placed(tree):
+    """ShapeDtypeStructs of `tree` on the default device, committed to it."""
+    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), tree)
+
+
 def _stack(trees):
     return jax.tree.map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *trees)
 
@@ -111,8 +117,8 @@ class Experiment:
         self._epoch = jax.jit(epoch, donate_argnums=0)
         self._init = jax.jit(jax.vmap(self.trainer.init))
 
-    def init_state(self) -> TrainState:
-        """Task banks are sampled on the host per seed with their own key; the rest is one jitted vmap."""
+    def _init_args(self):
+        """Task banks are sampled on the host per seed with their own key; the rest of init is one jitted vmap."""
         cfg = self.cfg
         banks = [
             self.env.task_banks(jax.random.fold_in(jax.random.PRNGKey(s.seed), 1), cfg.num_train_tasks,
@@ -120,13 +126,22 @@ class Experiment:
             for s in self.specs
         ]
         keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in self.specs])
-        return self._init(keys, _stack([b[0] for b in banks]), _stack([b[1] for b in banks]))
+        return keys, _stack([b[0] for b in banks]), _stack([b[1] for b in banks])
+
+    def init_state(self) -> TrainState:
+        return self._init(*self._init_args())
+
+    def abstract_state(self) -> TrainState:
+        """init_state's shapes, dtypes and placement, traced but not run: the target a checkpoint restores into."""
+        return _placed(jax.eval_shape(self._init, *self._init_args()))
 
     def compile(self, states: TrainState) -> float:
         """Compile the epoch once, ahead of time. Returns the compile seconds."""
         if self._compiled is None:
             t0 = time.perf_counter()
-            self._compiled = self._epoch.lower(states, self.hyper, jnp.int32(0)).compile()
+            # Lowered against explicit placements, not the arrays' own: init's arrays are uncommitted and
+            # restored ones committed, and the two lower to different programs with different float results.
+            self._compiled = self._epoch.lower(_placed(states), self.hyper, jnp.int32(0)).compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 

@@ -1,11 +1,13 @@
-"""The command line: a tiny run's outputs, and clear one-line errors for bad input."""
+"""The command line: a tiny run's outputs, and clear one-line errors for bad input and bad --resume."""
 
 import json
 import os
+import shutil
 
 import pytest
 
 from experiments.train import main
+from tests.conftest import tiny_config
 
 
 def test_tiny_run_writes_outputs(tmp_path, capsys):
@@ -62,3 +64,76 @@ def test_bad_input_exits_2_with_one_line_naming_the_field(args, field, tmp_path,
     assert len(err.splitlines()) == 1 and "Traceback" not in err
     assert field in err
     assert not os.path.exists(tmp_path / "x" / "metrics.jsonl")  # nothing compiled or written
+
+
+@pytest.fixture
+def saved_run(tmp_path):
+    """A run directory holding only the config.json the CLI writes: enough for every refusal below."""
+    out = tmp_path / "saved"
+    out.mkdir()
+    cfg, _ = tiny_config()
+    with open(out / "config.json", "w") as f:
+        json.dump(dict(config=cfg.to_dict(), preset="tiny", seeds=[0], sweep={}, runs=[{"seed": 0}]), f)
+    return out
+
+
+RESUME_CONFLICTS = [
+    (["--set", "c_mi=0.5"], "c_mi"),
+    (["--set", "rl_hidden=32,32"], "rl_hidden"),
+    (["--epochs", "10"], "epochs"),
+    (["--env", "cheetah-vel"], "env"),
+    (["--algo", "pearl"], "algo"),
+    (["--preset", "cpu"], "preset"),
+    (["--seeds", "0,1"], "seeds"),
+    (["--sweep", "c_mi=0,0.1"], "sweep"),
+    (["--overwrite"], "overwrite"),
+    (["--out", "elsewhere"], "out"),
+    (["--set", "no_such_field=1"], "no_such_field"),
+    (["--stop-after", "0"], "stop-after"),
+]
+
+
+@pytest.mark.parametrize("args,field", RESUME_CONFLICTS, ids=[" ".join(a) for a, _ in RESUME_CONFLICTS])
+def test_resume_refuses_a_flag_that_conflicts_with_the_saved_config(args, field, saved_run, capsys):
+    code = main(["--resume", str(saved_run), "--quiet", *args])
+    err = capsys.readouterr().err.strip()
+    assert code == 2
+    assert len(err.splitlines()) == 1 and "Traceback" not in err
+    assert field in err
+    assert os.listdir(saved_run) == ["config.json"]  # refused before anything was touched
+
+
+def test_resume_accepts_flags_that_repeat_the_saved_config(saved_run, capsys):
+    code = main(["--resume", str(saved_run), "--quiet", "--set", "c_mi=0.1", "--preset", "tiny", "--seeds", "0",
+                 "--env", "point-robot", "--out", str(saved_run)])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and err.startswith("error: checkpoint: no complete checkpoint")  # got past the flags
+
+
+BAD_RUN_DIRS = [
+    ("missing", "is not a directory"),
+    ("no-config", "config.json not found"),
+    ("not-json", "is not valid JSON"),
+    ("unknown-field", "unknown config field(s): bogus"),
+    ("bad-value", "batch_size: must be positive"),
+]
+
+
+@pytest.mark.parametrize("case,expect", BAD_RUN_DIRS, ids=[c for c, _ in BAD_RUN_DIRS])
+def test_resume_of_a_bad_run_directory_is_a_clear_error(case, expect, saved_run, capsys):
+    saved = json.load(open(saved_run / "config.json"))
+    if case == "missing":
+        shutil.rmtree(saved_run)
+    elif case == "no-config":
+        os.remove(saved_run / "config.json")
+    elif case == "not-json":
+        (saved_run / "config.json").write_text('{"config": ')
+    elif case == "unknown-field":
+        saved["config"]["bogus"] = 1
+        json.dump(saved, open(saved_run / "config.json", "w"))
+    elif case == "bad-value":
+        saved["config"]["batch_size"] = 0
+        json.dump(saved, open(saved_run / "config.json", "w"))
+    code = main(["--resume", str(saved_run), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and expect in err

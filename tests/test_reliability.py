@@ -1,0 +1,248 @@
+"""Runs that survive: exact resume, SIGTERM, kill -9 mid-checkpoint, bad checkpoints, the NaN guard.
+
+Every training run here uses the one config RUN, so its epoch compiles once; the subprocesses load it from the
+persistent compilation cache that tests/conftest.py sets up.
+"""
+
+import json
+import math
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import numpy as np
+import pytest
+
+from experiments.train import build_parser, main, setup
+from globex_jax.checkpoint import Checkpoints
+
+ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+EPOCHS = 6
+# Epochs of about a quarter second, so that a signal sent after the first one lands mid-run.
+RUN = ["--preset", "tiny", "--seeds", "0,1", "--epochs", str(EPOCHS), "--set", "grad_steps_per_epoch=400",
+       "--set", "checkpoint_every=2", "--set", "max_to_keep=2", "--quiet"]
+
+# Runs the CLI with orbax's commit (the rename of the finished temporary directory) of epoch 4's checkpoint
+# blocked, after telling the test through the file $MARKER; the test then kills it with SIGKILL.
+HANG_IN_COMMIT = """
+import os, sys, time
+from orbax.checkpoint._src.path import atomicity
+
+finalize = atomicity.AtomicRenameTemporaryPath.finalize
+
+async def hang(self, *args, **kwargs):
+    if self.get_final().name == "4":
+        open(os.environ["MARKER"], "w").close()
+        time.sleep(600)
+    return await finalize(self, *args, **kwargs)
+
+atomicity.AtomicRenameTemporaryPath.finalize = hang
+from experiments.train import main
+sys.exit(main(sys.argv[1:]))
+"""
+
+
+def rows(out):
+    with open(os.path.join(out, "metrics.jsonl")) as f:
+        return [json.loads(line) for line in f]
+
+
+def without_wall(rs):
+    return [{k: v for k, v in r.items() if k != "wall_s"} for r in rs]
+
+
+def complete(out):
+    return sorted(int(n) for n in os.listdir(os.path.join(out, "checkpoints")) if n.isdigit())
+
+
+def final_digest(out):
+    ckpt = Checkpoints(str(out), 2)
+    try:
+        return ckpt.meta(EPOCHS)["digest"]
+    finally:
+        ckpt.close()
+
+
+def assert_same_run(out, straight):
+    """Every metrics field but wall_s, and the whole final TrainState bit for bit (its digest)."""
+    assert without_wall(rows(out)) == without_wall(rows(straight))
+    assert final_digest(out) == final_digest(straight)
+    with open(os.path.join(out, "metrics.csv")) as f:
+        assert len(f.read().splitlines()) == 1 + len(rows(straight))
+
+
+def spawn(args, code=None, **env):
+    """A training process of its own, sharing this session's compilation cache."""
+    cmd = [sys.executable, "-c", code, *args] if code else [sys.executable, "-m", "experiments.train", *args]
+    env = dict(os.environ, PYTHONPATH=ROOT, PYTHONUNBUFFERED="1", **env)
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def wait_for(condition, proc, timeout=300.0):
+    t0 = time.monotonic()
+    while not condition():
+        if proc.poll() is not None:
+            pytest.fail(f"the training process exited with {proc.returncode} first: {proc.communicate()[1][-2000:]}")
+        if time.monotonic() - t0 > timeout:
+            proc.kill()
+            pytest.fail("timed out waiting for the training process")
+        time.sleep(0.005)
+
+
+def resume(out, capsys, *extra):
+    capsys.readouterr()
+    code = main(["--resume", str(out), "--quiet", *extra])
+    return code, capsys.readouterr().err.strip()
+
+
+@pytest.fixture(scope="module")
+def straight(tmp_path_factory):
+    out = tmp_path_factory.mktemp("straight") / "run"
+    assert main([*RUN, "--out", str(out)]) == 0
+    return out
+
+
+def test_straight_run_checkpoints_and_prunes(straight):
+    assert complete(straight) == [4, 6]  # every 2 epochs and the last, max_to_keep=2
+    assert [r["epoch"] for r in rows(straight)] == [e for e in range(1, EPOCHS + 1) for _ in (0, 1)]
+    summary = json.load(open(straight / "summary.json"))
+    assert summary["resumed_from_epoch"] is None and summary["epochs_run"] == EPOCHS
+
+
+def test_stop_then_resume_equals_the_uninterrupted_run(straight, tmp_path, capsys):
+    out = tmp_path / "run"
+    assert main([*RUN, "--out", str(out), "--stop-after", "3"]) == 0
+    err = capsys.readouterr().err.strip()
+    assert err == (f"stopped after epoch 3 of {EPOCHS} (--stop-after), checkpoint saved; "
+                   f"resume with: python -m experiments.train --resume {out}")
+    assert complete(out) == [2, 3]
+    code, err = resume(out, capsys)
+    assert code == 0
+    assert err == f"resumed {out} from epoch 3 of {EPOCHS} ({out / 'checkpoints' / '3'})"
+    summary = json.load(open(out / "summary.json"))
+    assert summary["resumed_from_epoch"] == 3 and summary["epochs_run"] == EPOCHS - 3
+    assert_same_run(out, straight)
+    assert complete(out) == [4, 6]
+    # A finished run resumes to nothing, and says so.
+    code, err = resume(out, capsys)
+    assert code == 0 and f"from epoch {EPOCHS} of {EPOCHS}" in err
+    assert json.load(open(out / "summary.json"))["epochs_run"] == 0
+
+
+def test_sigterm_finishes_the_epoch_saves_and_resumes_exactly(straight, tmp_path, capsys):
+    out = tmp_path / "run"
+    proc = spawn([*RUN, "--out", str(out)])
+    jsonl = out / "metrics.jsonl"
+    wait_for(lambda: jsonl.exists() and jsonl.read_text().count("\n") >= 2, proc)  # epoch 1, both seeds
+    proc.send_signal(signal.SIGTERM)
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 128 + signal.SIGTERM, err
+    stopped = complete(out)[-1]
+    assert 1 <= stopped < EPOCHS, "the run ended before the signal arrived"
+    assert err.strip().splitlines()[-1] == (f"stopped after epoch {stopped} of {EPOCHS} (SIGTERM), checkpoint "
+                                            f"saved; resume with: python -m experiments.train --resume {out}")
+    assert max(r["epoch"] for r in rows(out)) == stopped
+    code, err = resume(out, capsys)
+    assert code == 0 and f"from epoch {stopped} of {EPOCHS}" in err
+    assert_same_run(out, straight)
+
+
+def test_kill9_while_writing_a_checkpoint_resumes_from_the_previous_one(straight, tmp_path, capsys):
+    out, marker = tmp_path / "run", tmp_path / "in-commit"
+    proc = spawn([*RUN, "--out", str(out)], code=HANG_IN_COMMIT, MARKER=str(marker))
+    wait_for(marker.exists, proc)
+    partial = [n for n in os.listdir(out / "checkpoints") if n.startswith("4.")]
+    assert partial, "epoch 4's checkpoint should be in its temporary directory"
+    proc.kill()
+    proc.communicate(timeout=60)
+    assert proc.returncode == -signal.SIGKILL
+    assert complete(out) == [2]  # the half-written one is not listed
+    assert max(r["epoch"] for r in rows(out)) == 4  # logged before the save began
+    code, err = resume(out, capsys)
+    assert code == 0 and f"from epoch 2 of {EPOCHS}" in err
+    assert_same_run(out, straight)
+    assert sorted(os.listdir(out / "checkpoints")) == ["4", "6"]  # the leftover is cleaned up
+
+
+def _flip_a_data_byte(ckpt_dir):
+    files = [os.path.join(d, f) for d, _, fs in os.walk(ckpt_dir / "state") for f in fs if os.sep + "d" in d]
+    path = max(files, key=os.path.getsize)
+    data = bytearray(open(path, "rb").read())
+    data[len(data) // 2] ^= 0x01
+    open(path, "wb").write(bytes(data))
+
+
+def _garble_array_metadata(ckpt_dir):
+    (ckpt_dir / "state" / "_METADATA").write_text("{not json")
+
+
+def _drop_the_record(ckpt_dir):
+    shutil.rmtree(ckpt_dir / "meta")
+
+
+@pytest.mark.parametrize("damage,expect", [
+    (_flip_a_data_byte, "is corrupt: its arrays do not match the digest saved with them"),
+    (_garble_array_metadata, "could not be read"),
+    (_drop_the_record, "could not be read"),
+], ids=["flipped-byte", "garbled-metadata", "missing-record"])
+def test_a_corrupt_checkpoint_is_refused_clearly_and_nothing_is_lost(straight, tmp_path, capsys, damage, expect):
+    out = tmp_path / "run"
+    shutil.copytree(straight, out)
+    damage(out / "checkpoints" / str(EPOCHS))
+    before = (out / "metrics.jsonl").read_text()
+    code, err = resume(out, capsys)
+    assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
+    assert err.startswith(f"error: checkpoint: {out / 'checkpoints' / str(EPOCHS)} ") and expect in err
+    assert err.endswith(f"delete {out / 'checkpoints' / str(EPOCHS)} to resume from epoch 4")
+    assert (out / "metrics.jsonl").read_text() == before and complete(out) == [4, 6]
+
+
+@pytest.mark.parametrize("field,value,expect", [
+    ("env", "sparse-point-robot", "env 'point-robot' there, 'sparse-point-robot' here"),
+    ("rl_hidden", [32, 32], "rl_hidden [16, 16] there, [32, 32] here"),
+])
+def test_a_checkpoint_of_another_config_is_refused_naming_the_field(straight, tmp_path, capsys, field, value,
+                                                                    expect):
+    out = tmp_path / "run"
+    shutil.copytree(straight, out)
+    saved = json.load(open(out / "config.json"))
+    saved["config"][field] = value
+    json.dump(saved, open(out / "config.json", "w"))
+    code, err = resume(out, capsys)
+    assert code == 2 and len(err.splitlines()) == 1
+    assert "was written by a different config" in err and expect in err
+
+
+def test_no_checkpoint_yet_is_a_clear_error(straight, tmp_path, capsys):
+    out = tmp_path / "run"
+    out.mkdir()
+    shutil.copy(straight / "config.json", out / "config.json")
+    code, err = resume(out, capsys)
+    assert code == 2 and "no complete checkpoint" in err and "--overwrite" in err
+
+
+def test_injected_nan_stops_naming_the_loss_and_the_last_good_checkpoint_loads(tmp_path, capsys):
+    out = tmp_path / "run"
+    # debug_nan_epoch is 0-based: the 4th epoch goes NaN; checkpoints were written after epochs 2 (and none at 3).
+    code = main(["--algo", "pearl", "--preset", "tiny", "--epochs", "4", "--set", "grad_steps_per_epoch=3",
+                 "--set", "checkpoint_every=2", "--set", "debug_nan_epoch=3", "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err.strip()
+    assert code == 3 and len(err.splitlines()) == 1
+    assert err.startswith("error: non-finite loss/q at epoch 4 (gradient step 0 of that epoch), run seed 0; ")
+    assert err.endswith(f"the last good checkpoint is epoch 2 ({out / 'checkpoints' / '2'})")
+    assert [r["epoch"] for r in rows(out)] == [1, 2, 3]  # nothing of the bad epoch is logged or saved
+    assert complete(out) == [2]
+    exp, _, _ = setup(build_parser().parse_args(["--resume", str(out)]))
+    ckpt = Checkpoints(str(out), exp.cfg.max_to_keep)
+    try:
+        states, meta = ckpt.restore_latest(exp.abstract_state, dict(
+            config=exp.cfg.to_dict(), runs=[s.as_dict() for s in exp.specs]))
+    finally:
+        ckpt.close()
+    assert meta["epoch"] == 2 and math.isfinite(meta["wall_s"])
+    assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(jax.device_get(states.params)))
+    assert int(states.grad_steps[0]) == 2 * 3
