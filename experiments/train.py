@@ -116,9 +116,9 @@ def load_run(run_dir: str):
         raise ConfigError(f"resume: {path} not found; --resume needs a run directory written by this program") from None
     except json.JSONDecodeError as e:
         raise ConfigError(f"resume: {path} is not valid JSON ({e})") from None
+    except ConfigError:
+        raise
     except (KeyError, TypeError, ValueError) as e:
-        if isinstance(e, ConfigError):
-            raise
         raise ConfigError(f"resume: {path} is damaged ({type(e).__name__}: {e})") from None
     return cfg, preset, specs
 
@@ -204,6 +204,9 @@ def main(argv: list[str] | None = None) -> int:
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # outside the epoch loop (compiling, plotting): the checkpoints are complete
+        print("interrupted", file=sys.stderr)
+        return 128 + signal.SIGINT
 
 
 def _make_env(name: str):
@@ -322,8 +325,7 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         return 3
     except KeyboardInterrupt:  # a second SIGINT: stop now, from the last complete checkpoint
         good = ckpt.epochs()
-        print(f"interrupted in epoch {done + 1}; "
-              + (f"{resume_hint} (from epoch {good[-1]})" if good else "no checkpoint was written"),
+        print("interrupted; " + (f"{resume_hint} (from epoch {good[-1]})" if good else "no checkpoint was written"),
               file=sys.stderr)
         return 128 + signal.SIGINT
     finally:

@@ -18,7 +18,7 @@ import numpy as np
 import pytest
 
 from experiments.train import build_parser, main, setup
-from globex_jax.checkpoint import Checkpoints
+from globex_jax.checkpoint import CheckpointError, Checkpoints
 
 ROOT = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 EPOCHS = 6
@@ -91,6 +91,10 @@ def wait_for(condition, proc, timeout=300.0):
             proc.kill()
             pytest.fail("timed out waiting for the training process")
         time.sleep(0.005)
+
+
+def record(exp):
+    return dict(config=exp.cfg.to_dict(), runs=[s.as_dict() for s in exp.specs])
 
 
 def resume(out, capsys, *extra):
@@ -217,6 +221,20 @@ def test_a_checkpoint_of_another_config_is_refused_naming_the_field(straight, tm
     assert "was written by a different config" in err and expect in err
 
 
+def test_stored_arrays_unlike_the_config_s_are_refused_not_cast(straight):
+    """Orbax would cast a stored int32 into a requested float32; a changed TrainState must not load silently."""
+    exp, _, _ = setup(build_parser().parse_args(["--resume", str(straight)]))
+    want = exp.abstract_state()
+    other = want.replace(env_steps=jax.ShapeDtypeStruct(want.env_steps.shape, np.float32,
+                                                        sharding=want.env_steps.sharding))
+    ckpt = Checkpoints(str(straight), 2)
+    try:
+        with pytest.raises(CheckpointError, match=r"holds env_steps as int32\[2\], this config builds float32\[2\]"):
+            ckpt.restore_latest(lambda: other, record(exp))
+    finally:
+        ckpt.close()
+
+
 def test_no_checkpoint_yet_is_a_clear_error(straight, tmp_path, capsys):
     out = tmp_path / "run"
     out.mkdir()
@@ -239,8 +257,7 @@ def test_injected_nan_stops_naming_the_loss_and_the_last_good_checkpoint_loads(t
     exp, _, _ = setup(build_parser().parse_args(["--resume", str(out)]))
     ckpt = Checkpoints(str(out), exp.cfg.max_to_keep)
     try:
-        states, meta = ckpt.restore_latest(exp.abstract_state, dict(
-            config=exp.cfg.to_dict(), runs=[s.as_dict() for s in exp.specs]))
+        states, meta = ckpt.restore_latest(exp.abstract_state, record(exp))
     finally:
         ckpt.close()
     assert meta["epoch"] == 2 and math.isfinite(meta["wall_s"])
