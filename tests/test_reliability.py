@@ -1,7 +1,8 @@
 """Runs that survive: exact resume, SIGTERM, kill -9 mid-checkpoint, bad checkpoints, the NaN guard.
 
-Every training run here uses the one config RUN, so its epoch compiles once; the subprocesses load it from the
-persistent compilation cache that tests/conftest.py sets up.
+Every training run here but the NaN one uses the one config RUN, so its programs compile once; the subprocesses
+load them from the persistent compilation cache that tests/conftest.py sets up (its directory reaches them through
+JAX_COMPILATION_CACHE_DIR in the environment).
 """
 
 import json
@@ -26,8 +27,9 @@ EPOCHS = 6
 RUN = ["--preset", "tiny", "--seeds", "0,1", "--epochs", str(EPOCHS), "--set", "grad_steps_per_epoch=400",
        "--set", "checkpoint_every=2", "--set", "max_to_keep=2", "--quiet"]
 
-# Runs the CLI with orbax's commit (the rename of the finished temporary directory) of epoch 4's checkpoint
-# blocked, after telling the test through the file $MARKER; the test then kills it with SIGKILL.
+# Runs the CLI with orbax's commit of epoch 4's checkpoint blocked: every file is written into the temporary
+# directory, which is not yet renamed. It tells the test through the file $MARKER; the test then sends SIGKILL.
+# This patches a private orbax module, so an orbax that moves it fails this test loudly (no marker appears).
 HANG_IN_COMMIT = """
 import os, sys, time
 from orbax.checkpoint._src.path import atomicity
@@ -245,21 +247,22 @@ def test_no_checkpoint_yet_is_a_clear_error(straight, tmp_path, capsys):
 
 def test_injected_nan_stops_naming_the_loss_and_the_last_good_checkpoint_loads(tmp_path, capsys):
     out = tmp_path / "run"
-    # debug_nan_epoch is 0-based: the 4th epoch goes NaN; checkpoints were written after epochs 2 (and none at 3).
-    code = main(["--algo", "pearl", "--preset", "tiny", "--epochs", "4", "--set", "grad_steps_per_epoch=3",
-                 "--set", "checkpoint_every=2", "--set", "debug_nan_epoch=3", "--out", str(out), "--quiet"])
+    # test_cli's tiny PEARL run (so the init program is shared), poisoned in its 2nd epoch (debug_nan_epoch is 0-based).
+    code = main(["--algo", "pearl", "--preset", "tiny", "--seeds", "0", "--epochs", "2", "--set",
+                 "grad_steps_per_epoch=3", "--set", "checkpoint_every=1", "--set", "debug_nan_epoch=1",
+                 "--out", str(out), "--quiet"])
     err = capsys.readouterr().err.strip()
     assert code == 3 and len(err.splitlines()) == 1
-    assert err.startswith("error: non-finite loss/q at epoch 4 (gradient step 0 of that epoch), run seed 0; ")
-    assert err.endswith(f"the last good checkpoint is epoch 2 ({out / 'checkpoints' / '2'})")
-    assert [r["epoch"] for r in rows(out)] == [1, 2, 3]  # nothing of the bad epoch is logged or saved
-    assert complete(out) == [2]
+    assert err.startswith("error: non-finite loss/q at epoch 2 (gradient step 0 of that epoch), run seed 0; ")
+    assert err.endswith(f"the last good checkpoint is epoch 1 ({out / 'checkpoints' / '1'})")
+    assert [r["epoch"] for r in rows(out)] == [1]  # nothing of the bad epoch is logged or saved
+    assert complete(out) == [1]
     exp, _, _ = setup(build_parser().parse_args(["--resume", str(out)]))
     ckpt = Checkpoints(str(out), exp.cfg.max_to_keep)
     try:
         states, meta = ckpt.restore_latest(exp.abstract_state, record(exp))
     finally:
         ckpt.close()
-    assert meta["epoch"] == 2 and math.isfinite(meta["wall_s"])
+    assert meta["epoch"] == 1 and math.isfinite(meta["wall_s"])
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(jax.device_get(states.params)))
-    assert int(states.grad_steps[0]) == 2 * 3
+    assert int(states.grad_steps[0]) == 3
