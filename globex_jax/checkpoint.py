@@ -17,6 +17,7 @@ from __future__ import annotations
 import contextlib
 import hashlib
 import os
+import sys
 from typing import Any, Callable
 
 import jax
@@ -42,13 +43,27 @@ def state_digest(states: Any) -> str:
 
 @contextlib.contextmanager
 def _reading(where: str, hint: str):
-    """Any failure inside orbax or tensorstore becomes one short CheckpointError line."""
+    """Any failure inside orbax or tensorstore becomes one short CheckpointError line.
+
+    When one read of a damaged checkpoint fails, orbax closes its event loop while tensorstore's other reads are
+    still in flight; their callbacks then print "Event loop is closed" tracebacks from tensorstore's threads, some
+    after the error has been raised. They say nothing more than the error does, so they are dropped, for the rest
+    of the process if the read failed.
+    """
+    previous = sys.unraisablehook
+
+    def hook(unraisable):
+        if not (isinstance(unraisable.exc_value, RuntimeError) and str(unraisable.exc_value) == "Event loop is closed"):
+            previous(unraisable)
+
+    sys.unraisablehook = hook
     try:
         yield
     except Exception as e:  # noqa: BLE001 - every way a read can fail is reported the same way
         text = " ".join(str(e).split())
         text = f"{type(e).__name__}: {text[:200]}{'...' if len(text) > 200 else ''}"
         raise CheckpointError(f"checkpoint: {where} could not be read ({text}){hint}") from None
+    sys.unraisablehook = previous
 
 
 def _shapes(tree: Any) -> dict[str, str]:

@@ -174,12 +174,20 @@ def test_kill9_while_writing_a_checkpoint_resumes_from_the_previous_one(straight
     assert sorted(os.listdir(out / "checkpoints")) == ["4", "6"]  # the leftover is cleaned up
 
 
+def _data_files(ckpt_dir):
+    return [os.path.join(d, f) for d, _, fs in os.walk(ckpt_dir / "state") for f in fs if d.endswith(os.sep + "d")]
+
+
 def _flip_a_data_byte(ckpt_dir):
-    files = [os.path.join(d, f) for d, _, fs in os.walk(ckpt_dir / "state") for f in fs if os.sep + "d" in d]
-    path = max(files, key=os.path.getsize)
+    path = max(_data_files(ckpt_dir), key=os.path.getsize)
     data = bytearray(open(path, "rb").read())
     data[len(data) // 2] ^= 0x01
     open(path, "wb").write(bytes(data))
+
+
+def _truncate_the_data_files(ckpt_dir):
+    for path in _data_files(ckpt_dir):
+        os.truncate(path, os.path.getsize(path) // 2)
 
 
 def _garble_array_metadata(ckpt_dir):
@@ -192,9 +200,10 @@ def _drop_the_record(ckpt_dir):
 
 @pytest.mark.parametrize("damage,expect", [
     (_flip_a_data_byte, "is corrupt: its arrays do not match the digest saved with them"),
+    (_truncate_the_data_files, "could not be read (ValueError: OUT_OF_RANGE"),
     (_garble_array_metadata, "could not be read"),
     (_drop_the_record, "could not be read"),
-], ids=["flipped-byte", "garbled-metadata", "missing-record"])
+], ids=["flipped-byte", "truncated-files", "garbled-metadata", "missing-record"])
 def test_a_corrupt_checkpoint_is_refused_clearly_and_nothing_is_lost(straight, tmp_path, capsys, damage, expect):
     out = tmp_path / "run"
     shutil.copytree(straight, out)
