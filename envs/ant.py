@@ -48,8 +48,11 @@ class AntDir(MjxEnv):
         idx = jax.random.randint(key, (n,), 0, len(self.angles))
         return AngleTask(angle=jnp.asarray(self.angles)[idx])
 
+    def fixed_bank(self):
+        return AngleTask(angle=jnp.asarray(self.angles))
+
     def task_banks(self, key, num_train, num_test):
-        return fixed_task_banks(self, AngleTask(angle=jnp.asarray(self.angles)), num_train, num_test)
+        return fixed_task_banks(self, self.fixed_bank(), num_train, num_test)
 
     def _obs(self, data, task):
         return jnp.concatenate([data.qpos[2:], data.qvel])

@@ -81,8 +81,11 @@ class CheetahDir(Cheetah):
         idx = jax.random.randint(key, (n,), 0, len(self.directions))
         return DirectionTask(direction=jnp.asarray(self.directions)[idx])
 
+    def fixed_bank(self):
+        return DirectionTask(direction=jnp.asarray(self.directions))
+
     def task_banks(self, key, num_train, num_test):
-        return fixed_task_banks(self, DirectionTask(direction=jnp.asarray(self.directions)), num_train, num_test)
+        return fixed_task_banks(self, self.fixed_bank(), num_train, num_test)
 
     def _reward_and_done(self, data0, data, action, task):
         v = self.forward_velocity(data0, data)

@@ -24,7 +24,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from envs.mjx_base import MjxEnv
+from envs.mjx_base import MjxEnv, data_field
 
 
 @struct.dataclass
@@ -59,10 +59,10 @@ class HumanoidDir(MjxEnv):
             [
                 data.qpos[2:],
                 data.qvel,
-                data.cinert.ravel(),
+                data_field(data, "cinert").ravel(),
                 data.cvel.ravel(),
                 data.qfrc_actuator,
-                data.cfrc_ext.ravel(),
+                data_field(data, "cfrc_ext").ravel(),
             ]
         )
 
@@ -75,7 +75,7 @@ class HumanoidDir(MjxEnv):
         delta = self.mass_center(data)[:2] - self.mass_center(data0)[:2]
         forward = self.forward_weight * jnp.dot(goal, delta) / self.timestep
         ctrl_cost = self.ctrl_cost * jnp.sum(data.ctrl**2)
-        impact = jnp.minimum(self.impact_cost * jnp.sum(data.cfrc_ext**2), self.max_impact_cost)
+        impact = jnp.minimum(self.impact_cost * jnp.sum(data_field(data, "cfrc_ext") ** 2), self.max_impact_cost)
         reward = forward + self.alive_bonus - ctrl_cost - impact
         z = data.qpos[2]
         lo, hi = self.healthy_z

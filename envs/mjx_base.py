@@ -74,6 +74,15 @@ def body_id(m: mujoco.MjModel, name: str) -> int:
     return mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, name)
 
 
+def data_field(data: mjx.Data, name: str) -> jax.Array:
+    """A Data field wherever this MJX keeps it: newer versions move JAX-only fields
+    (cinert, cfrc_ext, ...) into `data._impl` and deprecate the old attribute."""
+    impl = getattr(data, "_impl", None)
+    if impl is not None and name in getattr(type(impl), "__dataclass_fields__", {}):
+        return getattr(impl, name)
+    return getattr(data, name)
+
+
 def _like(new, old):
     """Cast `new`'s leaves to `old`'s dtypes, so step's output type equals reset's.
 
@@ -159,7 +168,11 @@ class MjxEnv(MetaEnv):
         return qpos, qvel
 
     def reset_to(self, qpos: jax.Array, qvel: jax.Array, task) -> EnvState:
-        """An episode of `task` starting from (qpos, qvel)."""
+        """An episode of `task` starting from (qpos, qvel).
+
+        MJX's forward pass writes normalised free-joint quaternions back into qpos (the reset
+        noise leaves them off the unit sphere); native MuJoCo normalises only internally.
+        """
         model = self.task_model(task)
         data = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype), qvel=qvel.astype(self._data0.qvel.dtype))
         data = self._post_step(model, mjx.forward(model, data))

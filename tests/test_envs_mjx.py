@@ -25,6 +25,7 @@ import numpy as np
 import pytest
 
 from envs.base import take_task
+from envs.mjx_base import data_field
 from envs.registry import make_env
 
 MJX_ENVS = [
@@ -57,7 +58,7 @@ slow = pytest.mark.slow
 
 # ---- shared pieces ------------------------------------------------------------------------------
 def snapshot(data) -> dict:
-    return {f: getattr(data, f) for f in FIELDS}
+    return {f: data_field(data, f) for f in FIELDS}
 
 
 def _avals(tree):
@@ -120,6 +121,8 @@ def native_rollout(env, m: mujoco.MjModel, qpos, qvel, actions) -> dict:
     """mj_step on the host from (qpos, qvel); the same snapshot fields as `make_rollout`."""
     d = mujoco.MjData(m)
     d.qpos[:], d.qvel[:] = np.asarray(qpos, np.float64), np.asarray(qvel, np.float64)
+    # MJX stores the normalised quaternions its forward pass uses; MuJoCo keeps them as given
+    mujoco.mj_normalizeQuat(m, d.qpos)
     mujoco.mj_forward(m, d)
     lo, hi = m.actuator_ctrlrange.T
     snaps = []
@@ -217,6 +220,7 @@ def x64_parity(name: str) -> dict:
         "obs_rel": float(obs_err),
         "reward": float(np.max(np.abs(ours["reward"][1:] - np.array([r for r, _ in rewards])))),
         "done_match": bool(np.array_equal(ours["terminated"][1:], np.array([d for _, d in rewards]))),
+        "max_cfrc_ext": float(np.abs(ref["cfrc_ext"]).max()),
     }
 
 
@@ -440,21 +444,28 @@ def test_rand_params_change_dynamics(rollouts, name):
 
 
 def _unhealthy_starts(env, name):
-    q, v = np.asarray(env.init_qpos, np.float32), np.zeros(env.mj_model.nv, np.float32)
-    starts = []
+    """States that break one health condition each and still break it one control step later.
+
+    A torso pushed into the floor bounces back within a step, so low starts fold the legs
+    instead (the ant's torso sphere cannot sink below 0.25 without penetrating).
+    """
+    q0 = np.asarray(env.init_qpos, np.float32)
+
+    def q(**changes):
+        out = q0.copy()
+        for i, v in changes.items():
+            out[int(i[1:])] = v
+        return out
+
     if name == "ant-dir":
-        starts = [q + np.eye(len(q))[2] * 0.6, q - np.eye(len(q))[2] * 0.45]  # z 1.15, 0.1
+        starts = [q(i2=1.15)]  # z > 1.0
     elif name == "humanoid-dir":
-        starts = [q + np.eye(len(q))[2] * 0.75, q - np.eye(len(q))[2] * 0.5]  # z 2.15, 0.9
-    elif name == "hopper-rand-params":
-        angle, low = q.copy(), q.copy()
-        angle[2], low[1] = 0.3, -0.6  # |angle| > 0.2; z 0.65 < 0.7
-        starts = [angle, low]
-    elif name == "walker-rand-params":
-        angle, low, high = q.copy(), q.copy(), q.copy()
-        angle[2], low[1], high[1] = 1.2, -0.5, 0.9  # |angle| > 1; z 0.75 < 0.8; z 2.15 > 2
-        starts = [angle, low, high]
-    return [(s, v) for s in starts]
+        starts = [q(i2=2.15), q(i2=0.9)]  # z > 2, z < 1 (still 0.98 after the floor's push)
+    elif name == "hopper-rand-params":  # |angle| > 0.2; folded legs, z 0.4 < 0.7
+        starts = [q(i2=0.3), q(i1=-0.85, i3=-2.6, i4=-2.6)]
+    else:  # |angle| > 1; z 2.15 > 2; folded legs, z 0.4 < 0.8
+        starts = [q(i2=1.2), q(i1=0.9), q(i1=-0.85, i3=-2.6, i4=-2.6, i6=-2.6, i7=-2.6)]
+    return [(s, np.zeros(env.mj_model.nv, np.float32)) for s in starts]
 
 
 @slow
@@ -477,7 +488,7 @@ def test_unhealthy_terminates(rollouts, name):
 @slow
 def test_cheetah_never_terminates(rollouts):
     env, *_ = rollouts("cheetah-vel")
-    flipped = np.asarray(env.init_qpos, np.float32)
+    flipped = np.array(env.init_qpos, np.float32)
     flipped[1:3] = (-0.5, 3.0)  # sunk and upside down
     assert not rollouts.run("cheetah-vel", qpos=flipped)["terminated"].any()
 
@@ -490,6 +501,8 @@ def test_parity_x64(x64_results, name):
     assert r["dtype"] == "float64"
     assert r["qpos"] < 1e-8 and r["qvel"] < 1e-8, r
     assert r["obs_rel"] < 1e-8, r  # cfrc_ext, cinert, ... from MJX equal native MuJoCo's
+    if name == "humanoid-dir":
+        assert r["max_cfrc_ext"] > 100, "no contact in the rollout: cfrc_ext went unchecked"
     assert r["reward"] < 1e-6, r  # the SPEC formula on native MuJoCo's state
     assert r["done_match"], r
 
