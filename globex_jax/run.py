@@ -151,6 +151,11 @@ class Experiment:
         ep = jax.device_put(np.int32(epoch_idx))
         with jax.transfer_guard("disallow"):
             states, metrics = self._compiled(states, self.hyper, ep)
+        # Wait in short sleeps rather than inside one blocking call, so that Python runs a signal handler
+        # (an interrupted run's acknowledgement, or a second signal's stop) while the device works.
+        done = jax.tree.leaves(metrics)[0]
+        while not done.is_ready():
+            time.sleep(0.01)
         return states, jax.device_get(metrics)
 
     def check_finite(self, metrics: dict, epoch_idx: int) -> None:
