@@ -7,8 +7,9 @@ world body included, as gym's humanoid.
 
 cfrc_ext needs MuJoCo's RNE post-constraint pass, which mj_step does not run;
 MJX offers it as `mjx.rne_postconstraint`, called after the last frame (and
-after reset's forward). The authors' MuJoCo 1.5 computed it inside every
-forward pass, so it is kept, cost term included.
+after reset's forward); only its cfrc_ext is kept (cacc and cfrc_int stay
+unset). The authors' MuJoCo 1.5 computed it inside every forward pass, so it
+is kept, cost term included.
 
 Reward: 0.25 * <(cos t, sin t), com_xy' - com_xy> / opt.timestep (oyster's
 divisor: the physics timestep, not dt) + 5 - 0.1 ||ctrl||^2
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from envs.mjx_base import MjxEnv, data_field
+from envs.mjx_base import MjxEnv, data_field, replace_data_field
 
 
 @struct.dataclass
@@ -52,7 +53,10 @@ class HumanoidDir(MjxEnv):
         return AngleTask(angle=jax.random.uniform(key, (n,), minval=0.0, maxval=2.0 * jnp.pi))
 
     def _post_step(self, model, data):
-        return mjx.rne_postconstraint(model, data)
+        # keep only cfrc_ext: the pass's cacc and cfrc_int (a sweep over the body tree) go unused,
+        # and XLA drops their computation
+        cfrc_ext = data_field(mjx.rne_postconstraint(model, data), "cfrc_ext")
+        return replace_data_field(data, "cfrc_ext", cfrc_ext)
 
     def _obs(self, data, task):
         return jnp.concatenate(

@@ -83,6 +83,14 @@ def data_field(data: mjx.Data, name: str) -> jax.Array:
     return getattr(data, name)
 
 
+def replace_data_field(data: mjx.Data, name: str, value: jax.Array) -> mjx.Data:
+    """`data` with field `name` set, wherever this MJX keeps it (see `data_field`)."""
+    impl = getattr(data, "_impl", None)
+    if impl is not None and name in getattr(type(impl), "__dataclass_fields__", {}):
+        return data.tree_replace({f"_impl.{name}": value})
+    return data.replace(**{name: value})
+
+
 def _like(new, old):
     """Cast `new`'s leaves to `old`'s dtypes, so step's output type equals reset's.
 

@@ -54,12 +54,15 @@ class Timing:
         return self.batch / (self.ms_per_step / 1e3)
 
 
-def time_program(init, step, batch: int, steps: int, repeats: int, key, settle: bool = False) -> Timing:
+def time_program(
+    init, step, batch: int, steps: int, repeats: int, key, settle: bool = False, min_sample_s: float = 0.2
+) -> Timing:
     """Time `steps` sequential calls of step(carry, key) -> carry inside one lax.scan.
 
     init(key) -> carry builds the batched carry. With `settle`, one step runs outside the
     scan first, so a step whose output type differs from init's (brax's) still scans; ours
-    keeps reset's type, which the tests check.
+    keeps reset's type, which the tests check. Each of the `repeats` samples chains as many
+    scans as last at least `min_sample_s`; the best sample is kept.
     """
     k_init, k_first, k_run = jax.random.split(key, 3)
     carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init)(k_init)
@@ -68,13 +71,17 @@ def time_program(init, step, batch: int, steps: int, repeats: int, key, settle: 
         return jax.lax.scan(lambda c, k: (step(c, k), None), carry, jax.random.split(key, steps))[0]
 
     compiled = jax.jit(run).lower(carry, k_run).compile()
+    start = time.perf_counter()
     carry = jax.block_until_ready(compiled(carry, k_run))  # first execution: allocations, caches
-    keys = np.asarray(jax.random.split(k_run, repeats))  # made before the clock starts: no eager op inside
+    chain = max(1, int(np.ceil(min_sample_s / max(time.perf_counter() - start, 1e-6))))
+    keys = np.asarray(jax.random.split(k_run, repeats * chain))  # made before the clock starts
     best = float("inf")
     for r in range(repeats):
         start = time.perf_counter()
-        carry = jax.block_until_ready(compiled(carry, keys[r]))
-        best = min(best, time.perf_counter() - start)
+        for c in range(chain):
+            carry = compiled(carry, keys[r * chain + c])
+        jax.block_until_ready(carry)
+        best = min(best, (time.perf_counter() - start) / chain)
     return Timing(ms_per_step=1e3 * best / steps, batch=batch)
 
 
@@ -184,7 +191,8 @@ def run_envs(args) -> int:
     if any(b < 1 for b in batches):
         raise ValueError(f"--batch-sizes: positive integers, got {args.batch_sizes!r}")
     solver = parse_solver(args.solver)
-    steps, repeats = (args.steps or (10 if args.quick else 100)), (args.repeats or 3)
+    steps = args.steps or (20 if args.quick else 100)
+    repeats = args.repeats or (3 if args.quick else 5)
     key = jax.random.PRNGKey(0)
 
     header = (
@@ -229,7 +237,7 @@ def run_envs(args) -> int:
             f"## envs: {datetime.date.today().isoformat()}, {machine()}",
             "",
             f"- versions: {versions()}",
-            f"- command: `{command}` (scan of {steps} control steps, best of {repeats})",
+            f"- command: `{command}` (scans of {steps} control steps, chained to >= 0.2 s a sample, best of {repeats})",
             f"- git commit: {git_commit()}; solver: {solver}",
             f"- our frames per control step: {frames}",
             "",
@@ -262,8 +270,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="MJX env throughput: ours, the raw mjx.step floor and brax's MJX envs")
     p.add_argument("--envs", default=",".join(MJX_ENVS), help="comma-separated env names")
     p.add_argument("--batch-sizes", default="1,64,1024", help="comma-separated batch sizes")
-    p.add_argument("--steps", type=int, default=None, help="control steps per timed scan (default 100, quick 10)")
-    p.add_argument("--repeats", type=int, default=None, help="timed scans, best kept (default 3)")
+    p.add_argument("--steps", type=int, default=None, help="control steps per timed scan (default 100, quick 20)")
+    p.add_argument("--repeats", type=int, default=None, help="timed samples, best kept (default 5, quick 3)")
     p.add_argument("--quick", action="store_true", help="fewer steps and repeats, for CPUs")
     p.add_argument(
         "--solver", default="default", help="our solver options: default, xml (brax's MJCF) or ITER,LS_ITER,EULERDAMP"
