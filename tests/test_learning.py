@@ -18,9 +18,10 @@ LEARN = dict(
     context_batch=32,
     grad_steps_per_epoch=500,
     epochs=50,
-    eval_every=5,
+    eval_every=1,
 )
-# Measured on a 2-core CPU: -12.6 after 50 epochs (the target of -9.0 is not reached yet).
+# Measured on a 2-core CPU: -12.6 at epoch 50, about -13 over epochs 46-50 (the target of -9.0 is
+# not reached yet). The assertion is on the mean of the last 5 evaluations, which is less noisy than one.
 THRESHOLD = -15.0
 
 
@@ -33,6 +34,7 @@ def test_globex_learns_point_robot():
         states, m = exp.epoch(states, e)
         exp.check_finite(m, e)
         rows.extend(exp.rows(m, e, 0.0))
-    first, last = rows[0]["adapt_return"], rows[-1]["adapt_return"]
-    assert last >= THRESHOLD, (first, last)
-    assert last > first
+    first = rows[0]["adapt_return"]
+    last5 = sum(r["adapt_return"] for r in rows[-5:]) / 5
+    assert last5 >= THRESHOLD, (first, last5)
+    assert last5 > first + 5.0
