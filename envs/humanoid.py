@@ -79,7 +79,8 @@ class HumanoidDir(MjxEnv):
         delta = self.mass_center(data)[:2] - self.mass_center(data0)[:2]
         forward = self.forward_weight * jnp.dot(goal, delta) / self.timestep
         ctrl_cost = self.ctrl_cost * jnp.sum(data.ctrl**2)
-        impact = jnp.minimum(self.impact_cost * jnp.sum(data_field(data, "cfrc_ext") ** 2), self.max_impact_cost)
+        cfrc_ext = data_field(data, "cfrc_ext")
+        impact = jnp.minimum(self.impact_cost * jnp.sum(cfrc_ext**2), self.max_impact_cost)
         reward = forward + self.alive_bonus - ctrl_cost - impact
         z = data.qpos[2]
         lo, hi = self.healthy_z

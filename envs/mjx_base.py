@@ -6,9 +6,9 @@ physics state carried in `EnvState.physics` is the full `mjx.Data`, so the
 solver's warm start survives between control steps exactly as in native
 MuJoCo, which the parity tests rely on.
 
-Subclasses set the MJCF, the frame count, the reset noise and three hooks:
-`_obs`, `_reward_and_done` and, where a task changes the physics,
-`task_model` / `task_mj_model`.
+Subclasses set the MJCF, the frame count and the reset noise, and fill in
+`_obs` and `_reward_and_done`; `_post_step` adds quantities mjx.step leaves
+out, and `task_model` / `task_mj_model` serve tasks that change the physics.
 """
 
 from __future__ import annotations
@@ -182,7 +182,8 @@ class MjxEnv(MetaEnv):
         noise leaves them off the unit sphere); native MuJoCo normalises only internally.
         """
         model = self.task_model(task)
-        data = self._data0.replace(qpos=qpos.astype(self._data0.qpos.dtype), qvel=qvel.astype(self._data0.qvel.dtype))
+        dtype = self._data0.qpos.dtype
+        data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
         data = self._post_step(model, mjx.forward(model, data))
         zero = jnp.zeros((), self._data0.qpos.dtype)
         return EnvState(

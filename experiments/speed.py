@@ -44,45 +44,44 @@ MJX_ENVS = {
 DEFAULT_OUT = "BENCHMARKS.md"
 
 
-@dataclass
-class Timing:
-    ms_per_step: float  # wall time of one sequential control step of the whole batch
-    batch: int
-
-    @property
-    def steps_per_s(self) -> float:
-        return self.batch / (self.ms_per_step / 1e3)
-
-
-def time_program(
-    init, step, batch: int, steps: int, repeats: int, key, settle: bool = False, min_sample_s: float = 0.2
-) -> Timing:
-    """Time `steps` sequential calls of step(carry, key) -> carry inside one lax.scan.
+class Program:
+    """`steps` sequential calls of step(carry, key) -> carry inside one lax.scan, compiled and warm.
 
     init(key) -> carry builds the batched carry. With `settle`, one step runs outside the
     scan first, so a step whose output type differs from init's (brax's) still scans; ours
-    keeps reset's type, which the tests check. Each of the `repeats` samples chains as many
-    scans as last at least `min_sample_s`; the best sample is kept.
+    keeps reset's type, which the tests check. A sample chains as many scans as last at
+    least `min_sample_s`; `best_ms` keeps the fastest sample per control step.
     """
-    k_init, k_first, k_run = jax.random.split(key, 3)
-    carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init)(k_init)
 
-    def run(carry, key):
-        return jax.lax.scan(lambda c, k: (step(c, k), None), carry, jax.random.split(key, steps))[0]
+    def __init__(self, init, step, batch, steps, key, settle=False, min_sample_s=0.2):
+        self.batch, self.steps = batch, steps
+        k_init, k_first, self._key = jax.random.split(key, 3)
+        carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init)(k_init)
 
-    compiled = jax.jit(run).lower(carry, k_run).compile()
-    start = time.perf_counter()
-    carry = jax.block_until_ready(compiled(carry, k_run))  # first execution: allocations, caches
-    chain = max(1, int(np.ceil(min_sample_s / max(time.perf_counter() - start, 1e-6))))
-    keys = np.asarray(jax.random.split(k_run, repeats * chain))  # made before the clock starts
-    best = float("inf")
-    for r in range(repeats):
+        def run(carry, key):
+            return jax.lax.scan(lambda c, k: (step(c, k), None), carry, jax.random.split(key, steps))[0]
+
+        # compiled ahead of time: a timed call cannot compile again
+        self._run = jax.jit(run).lower(carry, self._key).compile()
         start = time.perf_counter()
-        for c in range(chain):
-            carry = compiled(carry, keys[r * chain + c])
-        jax.block_until_ready(carry)
-        best = min(best, (time.perf_counter() - start) / chain)
-    return Timing(ms_per_step=1e3 * best / steps, batch=batch)
+        self._carry = jax.block_until_ready(self._run(carry, self._key))  # first execution: allocations
+        self._chain = max(1, int(np.ceil(min_sample_s / max(time.perf_counter() - start, 1e-6))))
+        self._samples = 0
+        self.best_ms = float("inf")
+
+    def sample(self) -> None:
+        # keys made before the clock starts: no eager op (and no compile) inside the timing
+        keys = np.asarray(jax.random.split(jax.random.fold_in(self._key, self._samples), self._chain))
+        self._samples += 1
+        start = time.perf_counter()
+        for k in keys:
+            self._carry = self._run(self._carry, k)
+        jax.block_until_ready(self._carry)
+        self.best_ms = min(self.best_ms, 1e3 * (time.perf_counter() - start) / (self._chain * self.steps))
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.batch / (self.best_ms / 1e3)
 
 
 def _bank(env, batch: int, key):
@@ -94,7 +93,7 @@ def _bank(env, batch: int, key):
     return take_task(bank, jnp.arange(batch) % jax.tree.leaves(bank)[0].shape[0])
 
 
-def bench_ours(env, batch, steps, repeats, key) -> Timing:
+def bench_ours(env, batch, steps, key) -> Program:
     # the tasks ride in the carry, unchanged: as constants, 1024 rand-params models would bloat the program
     tasks = _bank(env, batch, key)
 
@@ -106,10 +105,10 @@ def bench_ours(env, batch, steps, repeats, key) -> Timing:
         action = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
         return jax.vmap(env.step)(state, action, tasks), tasks
 
-    return time_program(init, step, batch, steps, repeats, key)
+    return Program(init, step, batch, steps, key)
 
 
-def bench_floor(env, batch, steps, repeats, key) -> Timing:
+def bench_floor(env, batch, steps, key) -> Program:
     tasks = _bank(env, batch, key)
 
     def init(k):
@@ -120,10 +119,10 @@ def bench_floor(env, batch, steps, repeats, key) -> Timing:
         ctrl = jax.vmap(env.ctrl)(jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0))
         return jax.vmap(lambda d, c, t: env.physics_step(env.task_model(t), d, c))(data, ctrl, tasks), tasks
 
-    return time_program(init, step, batch, steps, repeats, key)
+    return Program(init, step, batch, steps, key)
 
 
-def bench_brax(name, batch, steps, repeats, key) -> tuple[Timing, int]:
+def bench_brax(name, batch, steps, key) -> tuple[Program, int]:
     import brax.envs
 
     env = brax.envs.get_environment(name, backend="mjx")
@@ -132,9 +131,10 @@ def bench_brax(name, batch, steps, repeats, key) -> tuple[Timing, int]:
         return jax.vmap(env.reset)(jax.random.split(k, batch))
 
     def step(state, k):
-        return jax.vmap(env.step)(state, jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0))
+        action = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
+        return jax.vmap(env.step)(state, action)
 
-    return time_program(init, step, batch, steps, repeats, key, settle=True), int(env._n_frames)
+    return Program(init, step, batch, steps, key, settle=True), int(env._n_frames)
 
 
 def machine() -> str:
@@ -158,10 +158,14 @@ def versions() -> str:
 
 
 def git_commit() -> str:
+    """HEAD's short hash, with +dirty when tracked files have uncommitted changes."""
+
+    def git(*cmd):
+        return subprocess.run(["git", *cmd], capture_output=True, text=True, check=True).stdout.strip()
+
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, check=True)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True)
-        return out.stdout.strip() + ("+dirty" if dirty.stdout.strip() else "")
+        dirty = git("status", "--porcelain", "--untracked-files=no")
+        return git("rev-parse", "--short", "HEAD") + ("+dirty" if dirty else "")
     except (OSError, subprocess.CalledProcessError):
         return "unknown"
 
@@ -177,7 +181,8 @@ def parse_solver(text: str):
         it, ls, damp = text.split(",")
         return SolverOptions(iterations=int(it), ls_iterations=int(ls), eulerdamp=bool(int(damp)))
     except ValueError:
-        raise ValueError(f"--solver: expected default, xml or ITER,LS_ITER,EULERDAMP(0|1); got {text!r}") from None
+        allowed = "default, xml or ITER,LS_ITER,EULERDAMP(0|1)"
+        raise ValueError(f"--solver: expected {allowed}; got {text!r}") from None
 
 
 def run_envs(args) -> int:
@@ -209,26 +214,33 @@ def run_envs(args) -> int:
     for batch in batches:
         for name in names:
             env = envs[name]
-            ours = bench_ours(env, batch, steps, repeats, key)
+            ours = bench_ours(env, batch, steps, key)
             floor_key = (MJX_ENVS[name], name.endswith("rand-params"), batch)
             if not args.no_floor and floor_key not in floors:
-                floors[floor_key] = bench_floor(env, batch, steps, repeats, key)
+                floors[floor_key] = bench_floor(env, batch, steps, key)
             brax_key = (MJX_ENVS[name], batch)
             if not args.no_brax and brax_key not in braxes:
-                braxes[brax_key] = bench_brax(MJX_ENVS[name], batch, steps, repeats, key)
+                braxes[brax_key] = bench_brax(MJX_ENVS[name], batch, steps, key)
             floor, (brax, frames) = floors.get(floor_key), braxes.get(brax_key, (None, 0))
+            # interleaved samples, so a change in the machine's load hits all three alike
+            for _ in range(repeats):
+                for program in (ours, floor, brax):
+                    if program is not None:
+                        program.sample()
             row = "| {} | {} | {:.3f} | {:,.0f} | {} | {} | {} | {} |".format(
                 name,
                 batch,
-                ours.ms_per_step,
+                ours.best_ms,
                 ours.steps_per_s,
-                f"{floor.ms_per_step:.3f}" if floor else "-",
-                f"{brax.ms_per_step:.3f} ({frames})" if brax else "-",
-                f"{ours.ms_per_step / floor.ms_per_step:.2f}" if floor else "-",
-                f"{ours.ms_per_step / brax.ms_per_step:.2f}" if brax else "-",
+                f"{floor.best_ms:.3f}" if floor else "-",
+                f"{brax.best_ms:.3f} ({frames})" if brax else "-",
+                f"{ours.best_ms / floor.best_ms:.2f}" if floor else "-",
+                f"{ours.best_ms / brax.best_ms:.2f}" if brax else "-",
             )
             rows.append(row)
             print(row, flush=True)
+        floors.clear()  # free this batch size's programs
+        braxes.clear()
 
     command = "python -m experiments.speed " + " ".join(args.argv)
     frames = ", ".join(f"{n} {e.n_frames}" for n, e in envs.items())
@@ -237,7 +249,8 @@ def run_envs(args) -> int:
             f"## envs: {datetime.date.today().isoformat()}, {machine()}",
             "",
             f"- versions: {versions()}",
-            f"- command: `{command}` (scans of {steps} control steps, chained to >= 0.2 s a sample, best of {repeats})",
+            f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
+            f" ours, floor and brax sampled in turn, best of {repeats} each",
             f"- git commit: {git_commit()}; solver: {solver}",
             f"- our frames per control step: {frames}",
             "",
@@ -270,11 +283,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("envs", help="MJX env throughput: ours, the raw mjx.step floor and brax's MJX envs")
     p.add_argument("--envs", default=",".join(MJX_ENVS), help="comma-separated env names")
     p.add_argument("--batch-sizes", default="1,64,1024", help="comma-separated batch sizes")
-    p.add_argument("--steps", type=int, default=None, help="control steps per timed scan (default 100, quick 20)")
-    p.add_argument("--repeats", type=int, default=None, help="timed samples, best kept (default 5, quick 3)")
+    p.add_argument("--steps", type=int, help="control steps per timed scan (default 100, quick 20)")
+    p.add_argument("--repeats", type=int, help="timed samples, best kept (default 5, quick 3)")
     p.add_argument("--quick", action="store_true", help="fewer steps and repeats, for CPUs")
     p.add_argument(
-        "--solver", default="default", help="our solver options: default, xml (brax's MJCF) or ITER,LS_ITER,EULERDAMP"
+        "--solver",
+        default="default",
+        help="our solver options: default, xml (brax's MJCF) or ITER,LS_ITER,EULERDAMP",
     )
     p.add_argument("--no-floor", action="store_true", help="skip the raw mjx.step floor")
     p.add_argument("--no-brax", action="store_true", help="skip brax's MJX environments")

@@ -99,16 +99,16 @@ class Rollouts:
             else:
                 bank = env.sample_tasks(jax.random.fold_in(key, 1), 4)
             qpos, qvel = env.init_state(jax.random.fold_in(key, 2))
-            actions = np.asarray(
-                jax.random.uniform(jax.random.fold_in(key, 3), (F32_STEPS, env.action_size), minval=-1, maxval=1)
-            )
+            shape = (F32_STEPS, env.action_size)
+            actions = np.asarray(jax.random.uniform(jax.random.fold_in(key, 3), shape, minval=-1, maxval=1))
             self._cache[name] = (env, make_rollout(env), bank, qpos, qvel, actions)
         return self._cache[name]
 
     def run(self, name, task=None, qpos=None, qvel=None, actions=None):
         env, fn, bank, q0, v0, a0 = self(name)
         task = take_task(bank, 0) if task is None else task
-        out = fn(task, q0 if qpos is None else qpos, v0 if qvel is None else qvel, a0 if actions is None else actions)
+        qpos, qvel = q0 if qpos is None else qpos, v0 if qvel is None else qvel
+        out = fn(task, qpos, qvel, a0 if actions is None else actions)
         return {k: np.asarray(v, np.float64) for k, v in out.items()}
 
 
@@ -189,7 +189,8 @@ def spec_reward_done(name, S, t, action, task, body_mass=None):
     z, angle = qpos[1] + ROOT_HEIGHT, qpos[2]
     if name == "hopper-rand-params":
         state = np.concatenate([qpos, S["qvel"][t]])
-        healthy = np.isfinite(state).all() and (np.abs(state[2:]) < 100).all() and z > 0.7 and abs(angle) < 0.2
+        finite = np.isfinite(state).all() and (np.abs(state[2:]) < 100).all()
+        healthy = finite and z > 0.7 and abs(angle) < 0.2
     else:
         healthy = 0.8 < z < 2.0 and abs(angle) < 1.0
     return reward, not healthy
@@ -212,7 +213,8 @@ def x64_parity(name: str) -> dict:
         np.max(np.abs(ours["obs"][t] - spec_obs(name, ref, t)) / (1 + np.abs(spec_obs(name, ref, t))))
         for t in range(X64_STEPS + 1)
     )
-    rewards = [spec_reward_done(name, ref, t, actions[t - 1], params, m.body_mass) for t in range(1, X64_STEPS + 1)]
+    steps = range(1, X64_STEPS + 1)
+    rewards = [spec_reward_done(name, ref, t, actions[t - 1], params, m.body_mass) for t in steps]
     return {
         "dtype": str(ours["qpos"].dtype),
         "qpos": float(np.max(np.abs(ours["qpos"] - ref["qpos"]))),
@@ -290,7 +292,9 @@ def test_task_ranges():
     assert np.allclose(np.sort(np.unique(a)), [0.0, np.pi])
 
 
-@pytest.mark.parametrize("name,field,values", [("cheetah-dir", "direction", [-1, 1]), ("ant-dir", "angle", [0, np.pi])])
+@pytest.mark.parametrize(
+    "name,field,values", [("cheetah-dir", "direction", [-1, 1]), ("ant-dir", "angle", [0, np.pi])]
+)
 def test_fixed_tasks_test_equals_train(name, field, values):
     env = make_env(name)
     train, test = env.task_banks(jax.random.PRNGKey(0), 2, 2)
@@ -348,7 +352,8 @@ def test_rand_params_fields_and_set_const(name):
         unset = {f: np.array(getattr(m, f)) for f in rp.DERIVED_FIELDS}
         mujoco.mj_setConst(m, mujoco.MjData(m))
         for field in rp.MODEL_FIELDS:
-            np.testing.assert_allclose(bank.model[field][i], getattr(m, field), rtol=2e-6, atol=1e-7, err_msg=field)
+            want = getattr(m, field)
+            np.testing.assert_allclose(bank.model[field][i], want, rtol=2e-6, atol=1e-7, err_msg=field)
         assert any(not np.allclose(unset[f], getattr(m, f)) for f in ("body_invweight0", "dof_invweight0"))
 
 
@@ -408,7 +413,7 @@ def test_parity_float32(rollouts, name):
 
 
 @slow
-@pytest.mark.parametrize("name", ["cheetah-vel", "cheetah-dir", "cheetah-vel-sparse", "ant-dir", "humanoid-dir"])
+@pytest.mark.parametrize("name", [n for n in MJX_ENVS if not n.endswith("rand-params")])
 def test_tasks_change_rewards_not_dynamics(rollouts, name):
     env, _, bank, _, _, _ = rollouts(name)
     t0, t1 = take_task(bank, 0), take_task(bank, 1)
