@@ -14,6 +14,19 @@ Compilation is excluded: every timed program is compiled ahead of time
 timed call cannot recompile. brax's step returns a state of another type than
 its reset, so its carry is first put through one step outside the scan. The table is printed and appended to
 BENCHMARKS.md with the machine, library versions, command and git commit.
+
+`python -m experiments.speed trainer`: for an env and preset, and for each count
+in `--seeds` (that many seeds vmapped in one program, as `experiments.train`
+runs them), the compile time of the fused epoch with the persistent compilation
+cache off; the epoch's wall time, and its split into collect / train / eval from
+the trainer's own phases (`Trainer.collect`, `Trainer.train`,
+`Trainer.eval_metrics`) jitted and vmapped separately; training steps per
+second; the train phase's FLOP/s from XLA's `cost_analysis()` of the compiled
+phase, against two matmul ceilings measured in the same process at the same
+precision (an N^3 float32 matmul, and the step's own widest shape, e.g.
+[seeds, 4096, 300] x [seeds, 300, 300]); env steps per second in collection;
+peak device memory; and the projected full run (init + compile + epochs x
+epoch time).
 """
 
 from __future__ import annotations
@@ -244,27 +257,14 @@ def run_envs(args) -> int:
 
     command = "python -m experiments.speed " + " ".join(args.argv)
     frames = ", ".join(f"{n} {e.n_frames}" for n, e in envs.items())
-    report = "\n".join(
-        [
-            f"## envs: {datetime.date.today().isoformat()}, {machine()}",
-            "",
-            f"- versions: {versions()}",
-            f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
-            f" ours, floor and brax sampled in turn, best of {repeats} each",
-            f"- git commit: {git_commit()}; solver: {solver}",
-            f"- our frames per control step: {frames}",
-            "",
-            *rows,
-            "",
-        ]
-    )
-    if args.out:
-        new = not os.path.exists(args.out)
-        with open(args.out, "a") as f:
-            if new:
-                f.write(BENCHMARKS_HEADER)
-            f.write("\n" + report)
-        print(f"appended to {args.out}")
+    lines = [
+        f"- versions: {versions()}",
+        f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
+        f" ours, floor and brax sampled in turn, best of {repeats} each",
+        f"- git commit: {git_commit()}; solver: {solver}",
+        f"- our frames per control step: {frames}",
+    ]
+    _report(f"envs: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
     return 0
 
 
@@ -275,6 +275,253 @@ table names its machine, library versions, command and git commit. ms/step is
 the wall time of one sequential control step of the whole batch; steps/s counts
 env steps of all batch members.
 """
+
+
+def _report(title: str, lines: list[str], rows: list[str], out: str) -> None:
+    """Append `## title`, its bullet lines and its table to `out` (created with BENCHMARKS_HEADER if new)."""
+    if not out:
+        return
+    report = "\n".join([f"## {title}", "", *lines, "", *rows, ""])
+    new = not os.path.exists(out)
+    with open(out, "a") as f:
+        if new:
+            f.write(BENCHMARKS_HEADER)
+        f.write("\n" + report)
+    print(f"appended to {out}")
+
+
+# ------------------------------------------------------------------ trainer
+
+
+def _flops(compiled) -> float:
+    ca = compiled.cost_analysis()
+    if isinstance(ca, (list, tuple)):  # older jax: one dict per computation
+        ca = ca[0]
+    return float(ca.get("flops", 0.0)) if ca else 0.0
+
+
+def loop_body_counted_once() -> bool:
+    """Whether this backend's XLA cost analysis counts a while loop's body once, not once per trip.
+
+    Probed on a scan of 8 matmuls against one matmul (both compile in milliseconds).
+    """
+    x = jnp.ones((64, 64))
+    one = _flops(jax.jit(lambda a: a @ a).lower(x).compile())
+    loop = jax.jit(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0]).lower(x).compile()
+    return _flops(loop) < 4 * one
+
+
+def _best_s(fn, *args, repeats: int, chain: int = 1) -> float:
+    """Best wall seconds of `chain` calls of the compiled fn (outputs discarded), over `repeats` samples."""
+    jax.block_until_ready(fn(*args))
+    best = float("inf")
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        for _ in range(chain):
+            out = fn(*args)
+        jax.block_until_ready(out)
+        best = min(best, (time.perf_counter() - t0) / chain)
+    return best
+
+
+def matmul_ceiling(shape: tuple[int, int, int, int], precision: str, repeats: int = 5) -> float:
+    """FLOP/s of a [b, m, k] x [b, k, n] float32 matmul at `precision` (b = 1: a plain matmul).
+
+    Small shapes run as a scan of dependent products, so launch overhead does not count against them.
+    """
+    b, m, k, n = shape
+    ka, kb = jax.random.split(jax.random.PRNGKey(0))
+    a = jax.random.normal(ka, (b, m, k), jnp.float32)
+    w = jax.random.normal(kb, (b, k, n), jnp.float32) / np.sqrt(k)
+    flop = 2.0 * b * m * k * n
+    iters = max(1, int(2e11 // flop))  # each timed call does >= ~0.2 TFLOP
+    mm = lambda x: jnp.matmul(x, w, precision=precision)  # noqa: E731
+    if k == n and iters > 1:
+        fn = jax.jit(lambda x: jax.lax.fori_loop(0, iters, lambda _, c: mm(c), x))
+    else:
+        iters = 1
+        fn = jax.jit(mm)
+    compiled = fn.lower(a).compile()
+    return iters * flop / _best_s(compiled, a, repeats=repeats)
+
+
+def peak_memory_gib(device) -> str:
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    if not stats or "peak_bytes_in_use" not in stats:
+        return "n/a"
+    return f"{stats['peak_bytes_in_use'] / 2**30:.2f}"
+
+
+def _hms(seconds: float) -> str:
+    m, s = divmod(int(round(seconds)), 60)
+    h, m = divmod(m, 60)
+    return f"{h}:{m:02d}:{s:02d}"
+
+
+@dataclass
+class TrainerFigures:
+    seeds: int
+    init_s: float
+    compile_s: float  # the fused epoch
+    phase_compile_s: tuple[float, float, float]
+    epoch_s: float
+    collect_s: float
+    train_s: float
+    eval_s: float
+    train_flops: float  # all seeds, one train phase
+    collect_env_steps: int  # all seeds, one collection
+    peak_gib: str
+    epochs: int
+    grad_steps: int
+
+    @property
+    def steps_per_s(self) -> float:
+        return self.grad_steps / self.train_s
+
+    @property
+    def projected_s(self) -> float:
+        return self.init_s + self.compile_s + self.epochs * self.epoch_s
+
+
+def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool) -> TrainerFigures:
+    """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
+    from globex_jax.run import Experiment, _placed, make_specs
+
+    exp = Experiment(cfg, make_specs(list(range(n_seeds)), {}), env)
+    tr = exp.trainer
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(exp.init_state())  # includes compiling init and the initial collection
+    init_s = time.perf_counter() - t0
+    placed = _placed(states)
+
+    def timed(fn, *args):
+        t = time.perf_counter()
+        out = jax.block_until_ready(fn(*args))
+        return out, time.perf_counter() - t
+
+    compile_s, epoch_s = float("nan"), float("nan")
+    if fused:
+        compile_s = exp.compile(states)
+        ep = jax.device_put(np.int32(0))  # epoch 0 evaluates with eval_every=1 (the paper's)
+        (states, _), _ = timed(exp._compiled, states, exp.hyper, ep)  # first execution: allocations
+        epoch_s = float("inf")
+        for _ in range(repeats):
+            (states, _), dt = timed(exp._compiled, states, exp.hyper, ep)
+            epoch_s = min(epoch_s, dt)
+
+    def compile_phase(fn, *args):
+        t = time.perf_counter()
+        c = jax.jit(fn, donate_argnums=0).lower(*args).compile()
+        return c, time.perf_counter() - t
+
+    collect, c_collect = compile_phase(jax.vmap(tr.collect), placed)
+    train, c_train = compile_phase(jax.vmap(lambda s, h: tr.train(s, h)), placed, exp.hyper)
+    evaluate, c_eval = compile_phase(jax.vmap(tr.eval_metrics), placed)
+    flops = _flops(train)
+    if once:
+        flops *= cfg.grad_steps_per_epoch
+    best = dict(collect=float("inf"), train=float("inf"), eval=float("inf"))
+    for i in range(repeats + 1):  # the first round warms up (first executions allocate)
+        states, dt_c = timed(collect, states)
+        (states, _), dt_t = timed(train, states, exp.hyper)
+        (states, _), dt_e = timed(evaluate, states)
+        if i:
+            best = dict(collect=min(best["collect"], dt_c), train=min(best["train"], dt_t),
+                        eval=min(best["eval"], dt_e))
+    if not fused:
+        epoch_s = best["collect"] + best["train"] + best["eval"]
+    s = tr.sizes
+    env_steps = n_seeds * cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
+    figures = TrainerFigures(
+        seeds=n_seeds, init_s=init_s, compile_s=compile_s, phase_compile_s=(c_collect, c_train, c_eval),
+        epoch_s=epoch_s, collect_s=best["collect"], train_s=best["train"], eval_s=best["eval"],
+        train_flops=flops, collect_env_steps=env_steps, peak_gib=peak_memory_gib(jax.devices()[0]),
+        epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
+    )
+    del states
+    return figures
+
+
+def parse_counts(text: str) -> list[int]:
+    try:
+        counts = [int(c) for c in text.split(",") if c]
+    except ValueError:
+        counts = []
+    if not counts or any(c < 1 for c in counts):
+        raise ValueError(f"--seeds: comma-separated positive seed counts, e.g. 1,5,20; got {text!r}")
+    return counts
+
+
+def run_trainer(args) -> int:
+    from envs.registry import make_env
+    from experiments.train import parse_overrides
+    from globex_jax.config import make_config, validate
+    from globex_jax.trainer import sizes_for
+
+    # compile times are the point: a persistent cache would make them cache reads
+    jax.config.update("jax_enable_compilation_cache", False)
+    counts = parse_counts(args.seeds)
+    env = make_env(args.env)
+    cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
+                      episode_length=env.episode_length)
+    validate(cfg, env)
+    if args.repeats < 1:
+        raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
+    prec = cfg.matmul_precision
+    widest = max(cfg.rl_hidden)
+    rows_step = cfg.meta_batch * cfg.batch_size
+    once = loop_body_counted_once()
+    n = args.ceiling_size
+    big = matmul_ceiling((1, n, n, n), prec)
+    print(f"ceiling {n}^3 float32 matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
+
+    header = (
+        "| seeds | compile epoch s | compile collect / train / eval s | init s | epoch s | collect s | train s "
+        "| eval s | train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
+        "| collect env steps/s | peak GiB | projected run |"
+    )
+    rows = [header, "|" + "---|" * 16]
+    shapes = []
+    print(header, flush=True)
+    for count in counts:
+        shape = (count, rows_step, widest, widest)
+        step_ceiling = matmul_ceiling(shape, prec)
+        shapes.append(f"{count} x [{rows_step}, {widest}] x [{widest}, {widest}]: {step_ceiling / 1e12:.1f} TFLOP/s")
+        f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused)
+        achieved = f.train_flops / f.train_s
+        row = (
+            f"| {f.seeds} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
+            f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.collect_s:.3f} | {f.train_s:.3f} | {f.eval_s:.3f} "
+            f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
+            f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
+            f"| {f.collect_env_steps / f.collect_s:,.0f} | {f.peak_gib} | {_hms(f.projected_s)} |"
+        )
+        rows.append(row)
+        print(row, flush=True)
+
+    command = "python -m experiments.speed " + " ".join(args.argv)
+    s = sizes_for(cfg, env)
+    lines = [
+        f"- versions: {versions()}",
+        f"- command: `{command}`; git commit: {git_commit()}",
+        f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}; {cfg.epochs} epochs of "
+        f"{cfg.tasks_per_epoch} x ({s.prior_slots} + {s.posterior_slots}) slots of {s.H} steps, "
+        f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
+        f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "
+        f"every {cfg.eval_every} epoch(s)",
+        f"- ceilings at {prec}: {n}^3 float32 matmul {big / 1e12:.1f} TFLOP/s; step shape "
+        + "; ".join(shapes),
+        "- epoch s: best of {r} fused epochs (collect + train + eval, one program); collect/train/eval s: best of "
+        "{r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
+        "updates every vmapped seed); GFLOP/step: per seed, from the compiled train phase's cost_analysis()"
+        "{once}; projected run: init + compile + epochs x epoch s; peak GiB: device peak_bytes_in_use of the "
+        "process so far (n/a on CPU)".format(
+            r=args.repeats,
+            once=" (which counts the scan's body once, so times grad_steps_per_epoch)" if once else "",
+        ),
+    ]
+    _report(f"trainer: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
+    return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -295,6 +542,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-brax", action="store_true", help="skip brax's MJX environments")
     p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
     p.set_defaults(func=run_envs)
+
+    p = sub.add_parser("trainer", help="compile time, epoch split, FLOP/s and memory of the compiled trainer")
+    p.add_argument("--env", default="cheetah-vel", help="environment name")
+    p.add_argument("--algo", default="globex", help="globex or pearl")
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+    p.add_argument("--seeds", default="1", help="comma-separated seed counts, each one vmapped program, e.g. 1,5,20")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field, e.g. matmul_precision=high; repeatable")
+    p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
+    p.add_argument("--ceiling-size", type=int, default=8192, help="N of the N^3 matmul ceiling")
+    p.add_argument("--no-fused", action="store_true",
+                   help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
+    p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
+    p.set_defaults(func=run_trainer)
     return parser
 
 
