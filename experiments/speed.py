@@ -458,8 +458,6 @@ def run_trainer(args) -> int:
     from globex_jax.config import make_config, validate
     from globex_jax.trainer import sizes_for
 
-    # compile times are the point: a persistent cache would make them cache reads
-    jax.config.update("jax_enable_compilation_cache", False)
     counts = parse_counts(args.seeds)
     env = make_env(args.env)
     cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
@@ -467,6 +465,8 @@ def run_trainer(args) -> int:
     validate(cfg, env)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
+    # compile times are the point: a persistent cache would make them cache reads
+    jax.config.update("jax_enable_compilation_cache", False)
     prec = cfg.matmul_precision
     widest = max(cfg.rl_hidden)
     rows_step = cfg.meta_batch * cfg.batch_size

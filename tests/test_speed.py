@@ -1,0 +1,35 @@
+"""experiments.speed's trainer helpers on the CPU (the benchmark itself is for GPUs: it compiles four programs)."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import pytest
+
+from experiments import speed
+
+
+def test_matmul_ceiling_is_a_rate():
+    assert speed.matmul_ceiling((2, 64, 32, 32), "highest", repeats=1) > 0
+
+
+def test_cost_analysis_probe_matches_a_scan():
+    """The probe's answer predicts how a scan of 4 products is counted against one product."""
+    import jax
+
+    x = jnp.ones((32, 32))
+    one = speed._flops(jax.jit(lambda a: a @ a).lower(x).compile())
+    scan = speed._flops(jax.jit(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=4)[0])
+                        .lower(x).compile())
+    assert one > 0
+    assert (scan < 2 * one) == speed.loop_body_counted_once()
+
+
+@pytest.mark.parametrize("text", ["", "0", "1,x", "-1"])
+def test_bad_seed_counts_exit_2(text, capsys):
+    assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", text, "--out", ""]) == 2
+    assert "--seeds" in capsys.readouterr().err
+
+
+def test_bad_field_exits_2(capsys):
+    assert speed.main(["trainer", "--env", "point-robot", "--set", "matmul_precision=low", "--out", ""]) == 2
+    assert "matmul_precision" in capsys.readouterr().err
