@@ -353,6 +353,8 @@ def peak_memory_gib(device) -> str:
 
 
 def _hms(seconds: float) -> str:
+    if not np.isfinite(seconds):
+        return "-"
     m, s = divmod(int(round(seconds)), 60)
     h, m = divmod(m, 60)
     return f"{h}:{m:02d}:{s:02d}"
@@ -383,7 +385,8 @@ class TrainerFigures:
         return self.init_s + self.compile_s + self.epochs * self.epoch_s
 
 
-def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool) -> TrainerFigures:
+def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
+                  phases=("collect", "train", "eval")) -> TrainerFigures:
     """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
     from globex_jax.run import Experiment, _placed, make_specs
 
@@ -414,26 +417,34 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool)
         c = jax.jit(fn, donate_argnums=0).lower(*args).compile()
         return c, time.perf_counter() - t
 
-    collect, c_collect = compile_phase(jax.vmap(tr.collect), placed)
-    train, c_train = compile_phase(jax.vmap(lambda s, h: tr.train(s, h)), placed, exp.hyper)
-    evaluate, c_eval = compile_phase(jax.vmap(tr.eval_metrics), placed)
-    flops = _flops(train)
+    nan = float("nan")
+    programs = dict(
+        collect=(jax.vmap(tr.collect), (placed,)),
+        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, exp.hyper)),
+        eval=(jax.vmap(tr.eval_metrics), (placed,)),
+    )
+    compiled, compile_times = {}, {}
+    for name in phases:
+        compiled[name], compile_times[name] = compile_phase(programs[name][0], *programs[name][1])
+    flops = _flops(compiled["train"]) if "train" in compiled else nan
     if once:
         flops *= cfg.grad_steps_per_epoch
-    best = dict(collect=float("inf"), train=float("inf"), eval=float("inf"))
+    best = {name: float("inf") for name in phases}
     for i in range(repeats + 1):  # the first round warms up (first executions allocate)
-        states, dt_c = timed(collect, states)
-        (states, _), dt_t = timed(train, states, exp.hyper)
-        (states, _), dt_e = timed(evaluate, states)
-        if i:
-            best = dict(collect=min(best["collect"], dt_c), train=min(best["train"], dt_t),
-                        eval=min(best["eval"], dt_e))
+        for name in phases:
+            args = (states, exp.hyper) if name == "train" else (states,)
+            out, dt = timed(compiled[name], *args)
+            states = out if name == "collect" else out[0]
+            if i:
+                best[name] = min(best[name], dt)
+    best = {name: best.get(name, nan) for name in programs}
     if not fused:
         epoch_s = best["collect"] + best["train"] + best["eval"]
     s = tr.sizes
     env_steps = n_seeds * cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
     figures = TrainerFigures(
-        seeds=n_seeds, init_s=init_s, compile_s=compile_s, phase_compile_s=(c_collect, c_train, c_eval),
+        seeds=n_seeds, init_s=init_s, compile_s=compile_s,
+        phase_compile_s=tuple(compile_times.get(name, nan) for name in programs),
         epoch_s=epoch_s, collect_s=best["collect"], train_s=best["train"], eval_s=best["eval"],
         train_flops=flops, collect_env_steps=env_steps, peak_gib=peak_memory_gib(jax.devices()[0]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
@@ -459,6 +470,9 @@ def run_trainer(args) -> int:
     from globex_jax.trainer import sizes_for
 
     counts = parse_counts(args.seeds)
+    phases = tuple(p for p in args.phases.split(",") if p)
+    if not phases or any(p not in ("collect", "train", "eval") for p in phases):
+        raise ValueError(f"--phases: a comma-separated subset of collect,train,eval; got {args.phases!r}")
     env = make_env(args.env)
     cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
                       episode_length=env.episode_length)
@@ -487,7 +501,7 @@ def run_trainer(args) -> int:
         shape = (count, rows_step, widest, widest)
         step_ceiling = matmul_ceiling(shape, prec)
         shapes.append(f"{count} x [{rows_step}, {widest}] x [{widest}, {widest}]: {step_ceiling / 1e12:.1f} TFLOP/s")
-        f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused)
+        f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused, phases)
         achieved = f.train_flops / f.train_s
         row = (
             f"| {f.seeds} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
@@ -552,6 +566,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override a config field, e.g. matmul_precision=high; repeatable")
     p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
     p.add_argument("--ceiling-size", type=int, default=8192, help="N of the N^3 matmul ceiling")
+    p.add_argument("--phases", default="collect,train,eval",
+                   help="phases to compile and time apart (a subset of collect,train,eval)")
     p.add_argument("--no-fused", action="store_true",
                    help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
     p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
