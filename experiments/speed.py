@@ -385,6 +385,10 @@ class TrainerFigures:
         return self.init_s + self.compile_s + self.epochs * self.epoch_s
 
 
+def _progress(msg: str) -> None:
+    print(f"  {msg}", file=sys.stderr, flush=True)
+
+
 def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
                   phases=("collect", "train", "eval")) -> TrainerFigures:
     """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
@@ -395,6 +399,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
     t0 = time.perf_counter()
     states = jax.block_until_ready(exp.init_state())  # includes compiling init and the initial collection
     init_s = time.perf_counter() - t0
+    _progress(f"{n_seeds} seed(s): init (compile + initial collection) {init_s:.1f} s")
     placed = _placed(states)
 
     def timed(fn, *args):
@@ -405,12 +410,14 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
     compile_s, epoch_s = float("nan"), float("nan")
     if fused:
         compile_s = exp.compile(states)
+        _progress(f"fused epoch compiled in {compile_s:.1f} s")
         ep = jax.device_put(np.int32(0))  # epoch 0 evaluates with eval_every=1 (the paper's)
         (states, _), _ = timed(exp._compiled, states, exp.hyper, ep)  # first execution: allocations
         epoch_s = float("inf")
         for _ in range(repeats):
             (states, _), dt = timed(exp._compiled, states, exp.hyper, ep)
             epoch_s = min(epoch_s, dt)
+            _progress(f"fused epoch {dt:.3f} s")
 
     def compile_phase(fn, *args):
         t = time.perf_counter()
@@ -426,6 +433,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
     compiled, compile_times = {}, {}
     for name in phases:
         compiled[name], compile_times[name] = compile_phase(programs[name][0], *programs[name][1])
+        _progress(f"{name} compiled in {compile_times[name]:.1f} s")
     flops = _flops(compiled["train"]) if "train" in compiled else nan
     if once:
         flops *= cfg.grad_steps_per_epoch
@@ -437,6 +445,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
             states = out if name == "collect" else out[0]
             if i:
                 best[name] = min(best[name], dt)
+            _progress(f"{name} {dt:.3f} s{'' if i else ' (warm-up)'}")
     best = {name: best.get(name, nan) for name in programs}
     if not fused:
         epoch_s = best["collect"] + best["train"] + best["eval"]
