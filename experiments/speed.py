@@ -494,7 +494,8 @@ def run_trainer(args) -> int:
     widest = max(cfg.rl_hidden)
     rows_step = cfg.meta_batch * cfg.batch_size
     once = loop_body_counted_once()
-    n = args.ceiling_size
+    # an 8192^3 float32 product takes many seconds on a CPU
+    n = args.ceiling_size or (1024 if jax.devices()[0].platform == "cpu" else 8192)
     big = matmul_ceiling((1, n, n, n), prec)
     print(f"ceiling {n}^3 float32 matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
 
@@ -574,7 +575,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field, e.g. matmul_precision=high; repeatable")
     p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
-    p.add_argument("--ceiling-size", type=int, default=8192, help="N of the N^3 matmul ceiling")
+    p.add_argument("--ceiling-size", type=int, default=None,
+                   help="N of the N^3 matmul ceiling (default 8192; 1024 on a CPU)")
     p.add_argument("--phases", default="collect,train,eval",
                    help="phases to compile and time apart (a subset of collect,train,eval)")
     p.add_argument("--no-fused", action="store_true",
