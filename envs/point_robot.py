@@ -62,3 +62,22 @@ class SparsePointRobot(PointRobot):
     def reward(self, pos, goal):
         dist = jnp.linalg.norm(pos - goal, axis=-1)
         return jnp.where(dist <= self.goal_radius, 1.0 - dist, 0.0)
+
+
+class OraclePointRobot(PointRobot):
+    """A diagnostic, not a meta-task: point-robot with the goal appended to the observation, (x, y, gx, gy).
+
+    With the task observed, inference is not needed, so a run on it measures what the RL side (SAC,
+    buffers, collection, evaluation) reaches on the same schedule: an upper bound for the meta-task.
+    """
+
+    name = "point-robot-oracle"
+    obs_size = 4
+
+    def reset(self, key, task):
+        state = super().reset(key, task)
+        return state.replace(obs=jnp.concatenate([state.obs, task.goal]))
+
+    def step(self, state, action, task):
+        state = super().step(state, action, task)
+        return state.replace(obs=jnp.concatenate([state.obs, task.goal]))

@@ -10,6 +10,7 @@ from envs.base import MetaEnv
 _ENVS: dict[str, str] = {
     "point-robot": "envs.point_robot:PointRobot",
     "sparse-point-robot": "envs.point_robot:SparsePointRobot",
+    "point-robot-oracle": "envs.point_robot:OraclePointRobot",  # diagnostic: goal in the obs
     "cheetah-vel": "envs.cheetah:CheetahVel",
     "cheetah-dir": "envs.cheetah:CheetahDir",
     "cheetah-vel-sparse": "envs.cheetah:CheetahVelSparse",

@@ -356,7 +356,7 @@ def write_summary(exp, out: str, preset: str, states, rows_all: list[dict], timi
 
     cfg, specs = exp.cfg, exp.specs
     swept = [k for k, _ in specs[0].swept]
-    traj = exp.trajectories(states) if cfg.env in ("point-robot", "sparse-point-robot") else None
+    traj = exp.trajectories(states) if cfg.env in ("point-robot", "sparse-point-robot", "point-robot-oracle") else None
     plot_paths = plots.write_plots(out, rows_all, swept, cfg.env, cfg.algo, traj)
     runs = []
     for spec in specs:

@@ -181,6 +181,7 @@ _POINT = dict(
 PAPER: dict[str, dict[str, Any]] = {
     "point-robot": dict(_POINT),
     "sparse-point-robot": dict(_POINT, gamma=0.9),
+    "point-robot-oracle": dict(_POINT),  # the diagnostic upper bound: point-robot with the goal observed
     "cheetah-vel": dict(
         epochs=200, num_train_tasks=100, num_test_tasks=30, initial_steps=2000, tasks_per_epoch=5,
         prior_steps=400, posterior_steps=600, grad_steps_per_epoch=2000, batch_size=256,
@@ -229,7 +230,7 @@ CPU_SIZES: dict[str, Any] = dict(
     meta_batch=4,
     grad_steps_per_epoch=500,
 )
-CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100}
+CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100, "point-robot-oracle": 100}
 
 TINY_SIZES: dict[str, Any] = dict(
     encoder_hidden=(16, 16),

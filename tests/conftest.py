@@ -43,3 +43,43 @@ class TinySetup:
 @pytest.fixture(scope="session")
 def tiny():
     return TinySetup()
+
+
+# ---- smoke training of every MJX environment, in background workers ---------------------------------
+
+# Two workers, one per core: their compiles overlap the rest of the suite and each other.
+SMOKE_SPLIT = (
+    ("humanoid-dir", "walker-rand-params", "cheetah-vel", "cheetah-vel-sparse"),
+    ("ant-dir", "hopper-rand-params", "cheetah-dir"),
+)
+SMOKE_ENVS = tuple(name for group in SMOKE_SPLIT for name in group)
+
+
+@pytest.fixture(scope="session", autouse=True)
+def smoke_worker(request):
+    """Start tests/smoke_worker.py (two processes) when the session begins if a smoke-training test was selected.
+
+    Their MJX compiles take minutes on a 2-core CPU; started first, they overlap the rest of the suite.
+    """
+    if not any(item.module.__name__.endswith("test_smoke_training") for item in request.session.items):
+        yield None
+        return
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    # The tiny epoch's run time is negligible; a lower LLVM optimisation level shortens its compiles.
+    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
+    procs = [
+        subprocess.Popen(
+            [sys.executable, os.path.join(root, "tests", "smoke_worker.py"), *names],
+            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+        )
+        for names in SMOKE_SPLIT
+    ]
+    yield procs
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()

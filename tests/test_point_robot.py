@@ -44,3 +44,15 @@ def test_sparse_reward_radius():
 def test_registry_rejects_unknown_env():
     with pytest.raises(ValueError, match="unknown environment"):
         make_env("no-such-env")
+
+
+def test_oracle_diagnostic_observes_the_goal_and_keeps_the_dynamics():
+    oracle, plain = make_env("point-robot-oracle"), PointRobot()
+    assert oracle.obs_size == 4
+    task = take_task(oracle.sample_tasks(jax.random.PRNGKey(5), 3), 2)
+    so, sp = oracle.reset(jax.random.PRNGKey(0), task), plain.reset(jax.random.PRNGKey(0), task)
+    for a in ([0.5, -1.0], [1.0, 1.0], [-0.3, 0.2]):
+        so, sp = oracle.step(so, jnp.array(a), task), plain.step(sp, jnp.array(a), task)
+        np.testing.assert_array_equal(so.obs[:2], sp.obs)
+        np.testing.assert_array_equal(so.obs[2:], task.goal)
+        assert float(so.reward) == float(sp.reward)

@@ -1,0 +1,49 @@
+"""Smoke training (MJX environments issue): every environment trains one `tiny` epoch through the real
+trainer (collection with auto-reset, the fused update, Algorithm 2's evaluation: the program that
+`experiments.train` compiles) without error, with finite losses, parameters and returns, and with the
+environment-step count the schedule implies. The epochs run in tests/smoke_worker.py, started by
+conftest.py (two processes) at the beginning of the session.
+"""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tests.conftest import SMOKE_ENVS
+
+
+@pytest.fixture(scope="module")
+def smoke_results(smoke_worker):
+    results = {}
+    for proc in smoke_worker:
+        out, err = proc.communicate(timeout=1500)
+        assert proc.returncode == 0, err[-4000:]
+        for line in out.splitlines():
+            if line.startswith("{"):
+                results.update(json.loads(line))
+    return results
+
+
+@pytest.mark.parametrize("name", SMOKE_ENVS)
+def test_one_tiny_epoch_trains(smoke_results, name):
+    res = smoke_results[name]
+    assert "error" not in res, res.get("error")
+    assert res["nonfinite"] is None, res["nonfinite"]
+    row = res["row"]
+    assert row["env_steps"] == res["expected_env_steps"]
+    assert row["grad_steps"] == res["grad_steps"]
+    for key in ("adapt_return", "adapt_return_std", "explore_return"):
+        assert np.isfinite(row[key]), key
+    for loss in res["losses"]:
+        assert np.isfinite(row[f"loss/{loss}"]), loss
+    assert row["evictions"] == 0
+
+
+def test_every_registered_mjx_env_is_smoke_trained():
+    from envs.registry import env_names
+
+    pure_jax = {"point-robot", "sparse-point-robot", "point-robot-oracle"}  # trained by the other test modules
+    assert sorted(SMOKE_ENVS) == sorted(set(env_names()) - pure_jax)
