@@ -185,6 +185,14 @@ def _flip_a_data_byte(ckpt_dir):
     open(path, "wb").write(bytes(data))
 
 
+def _change_the_saved_digest(ckpt_dir):
+    """Deterministic stand-in for bit rot that still decodes: the arrays no longer match the saved digest."""
+    path = ckpt_dir / "meta" / "metadata"
+    meta = json.loads(path.read_text())
+    meta["digest"] = ("0" if meta["digest"][0] != "0" else "1") + meta["digest"][1:]
+    path.write_text(json.dumps(meta))
+
+
 def _truncate_the_data_files(ckpt_dir):
     for path in _data_files(ckpt_dir):
         os.truncate(path, os.path.getsize(path) // 2)
@@ -198,12 +206,19 @@ def _drop_the_record(ckpt_dir):
     shutil.rmtree(ckpt_dir / "meta")
 
 
+# The array data are compressed and their order in the file varies between runs, so a flipped byte either
+# breaks decompression ("could not be read") or decodes to other values (caught by the digest): both are
+# clean refusals. The digest path itself is pinned down by "changed-digest".
+_EITHER = ("is corrupt: its arrays do not match the digest saved with them", "could not be read")
+
+
 @pytest.mark.parametrize("damage,expect", [
-    (_flip_a_data_byte, "is corrupt: its arrays do not match the digest saved with them"),
-    (_truncate_the_data_files, "could not be read (ValueError: OUT_OF_RANGE"),
-    (_garble_array_metadata, "could not be read"),
-    (_drop_the_record, "could not be read"),
-], ids=["flipped-byte", "truncated-files", "garbled-metadata", "missing-record"])
+    (_flip_a_data_byte, _EITHER),
+    (_change_the_saved_digest, ("is corrupt: its arrays do not match the digest saved with them",)),
+    (_truncate_the_data_files, ("could not be read (ValueError: OUT_OF_RANGE",)),
+    (_garble_array_metadata, ("could not be read",)),
+    (_drop_the_record, ("could not be read",)),
+], ids=["flipped-byte", "changed-digest", "truncated-files", "garbled-metadata", "missing-record"])
 def test_a_corrupt_checkpoint_is_refused_clearly_and_nothing_is_lost(straight, tmp_path, capsys, damage, expect):
     out = tmp_path / "run"
     shutil.copytree(straight, out)
@@ -211,7 +226,8 @@ def test_a_corrupt_checkpoint_is_refused_clearly_and_nothing_is_lost(straight, t
     before = (out / "metrics.jsonl").read_text()
     code, err = resume(out, capsys)
     assert code == 2 and len(err.splitlines()) == 1 and "Traceback" not in err
-    assert err.startswith(f"error: checkpoint: {out / 'checkpoints' / str(EPOCHS)} ") and expect in err
+    assert err.startswith(f"error: checkpoint: {out / 'checkpoints' / str(EPOCHS)} ")
+    assert any(e in err for e in expect), err
     assert err.endswith(f"delete {out / 'checkpoints' / str(EPOCHS)} to resume from epoch 4")
     assert (out / "metrics.jsonl").read_text() == before and complete(out) == [4, 6]
 
