@@ -71,13 +71,18 @@ def smoke_worker(request):
     env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
     # The tiny epoch's run time is negligible; a lower LLVM optimisation level shortens its compiles.
     env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-    procs = [
-        subprocess.Popen(
+    import tempfile
+
+    # stderr goes to a file, not a pipe: a worker's warnings must not fill a pipe nobody reads until the end.
+    procs = []
+    for names in SMOKE_SPLIT:
+        err_file = tempfile.TemporaryFile(mode="w+")
+        proc = subprocess.Popen(
             [sys.executable, os.path.join(root, "tests", "smoke_worker.py"), *names],
-            cwd=root, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+            cwd=root, env=env, stdout=subprocess.PIPE, stderr=err_file, text=True,
         )
-        for names in SMOKE_SPLIT
-    ]
+        proc.err_file = err_file  # read by test_smoke_training.py if the worker fails
+        procs.append(proc)
     yield procs
     for proc in procs:
         if proc.poll() is None:

@@ -19,8 +19,10 @@ from tests.conftest import SMOKE_ENVS
 def smoke_results(smoke_worker):
     results = {}
     for proc in smoke_worker:
-        out, err = proc.communicate(timeout=1500)
-        assert proc.returncode == 0, err[-4000:]
+        out, _ = proc.communicate(timeout=1500)
+        if proc.returncode != 0:
+            proc.err_file.seek(0)
+            pytest.fail(f"smoke worker {proc.args[2:]} exited {proc.returncode}:\n{proc.err_file.read()[-4000:]}")
         for line in out.splitlines():
             if line.startswith("{"):
                 results.update(json.loads(line))
