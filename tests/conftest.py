@@ -55,6 +55,49 @@ SMOKE_SPLIT = (
 SMOKE_ENVS = tuple(name for group in SMOKE_SPLIT for name in group)
 
 
+def start_worker(script: str, args, xla_flags: str = ""):
+    """Run `script` (a path) with `args` in a subprocess with the repository on PYTHONPATH.
+
+    stderr goes to a temporary file, not a pipe: a worker's warnings must not fill a pipe nobody reads until
+    the end. Collect with `worker_results`.
+    """
+    import subprocess
+    import sys
+    import tempfile
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    if xla_flags:
+        env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " " + xla_flags).strip()
+    err_file = tempfile.TemporaryFile(mode="w+")
+    proc = subprocess.Popen([sys.executable, script, *args], cwd=root, env=env, stdout=subprocess.PIPE,
+                            stderr=err_file, text=True)
+    proc.err_file = err_file
+    return proc
+
+
+def worker_results(proc, timeout: float) -> dict:
+    """Wait for a worker and merge the JSON objects it printed one per line; fail with its stderr if it failed."""
+    import json
+
+    out, _ = proc.communicate(timeout=timeout)
+    if proc.returncode != 0:
+        proc.err_file.seek(0)
+        pytest.fail(f"worker {proc.args[1:]} exited {proc.returncode}:\n{proc.err_file.read()[-4000:]}")
+    results = {}
+    for line in out.splitlines():
+        if line.startswith("{"):
+            results.update(json.loads(line))
+    return results
+
+
+def stop_workers(procs) -> None:
+    for proc in procs:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 @pytest.fixture(scope="session", autouse=True)
 def smoke_worker(request):
     """Start tests/smoke_worker.py (two processes) when the session begins if a smoke-training test was selected.
@@ -64,27 +107,8 @@ def smoke_worker(request):
     if not any(item.module.__name__.endswith("test_smoke_training") for item in request.session.items):
         yield None
         return
-    import subprocess
-    import sys
-
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "smoke_worker.py")
     # The tiny epoch's run time is negligible; a lower LLVM optimisation level shortens its compiles.
-    env["XLA_FLAGS"] = (env.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0").strip()
-    import tempfile
-
-    # stderr goes to a file, not a pipe: a worker's warnings must not fill a pipe nobody reads until the end.
-    procs = []
-    for names in SMOKE_SPLIT:
-        err_file = tempfile.TemporaryFile(mode="w+")
-        proc = subprocess.Popen(
-            [sys.executable, os.path.join(root, "tests", "smoke_worker.py"), *names],
-            cwd=root, env=env, stdout=subprocess.PIPE, stderr=err_file, text=True,
-        )
-        proc.err_file = err_file  # read by test_smoke_training.py if the worker fails
-        procs.append(proc)
+    procs = [start_worker(script, names, "--xla_backend_optimization_level=0") for names in SMOKE_SPLIT]
     yield procs
-    for proc in procs:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    stop_workers(procs)

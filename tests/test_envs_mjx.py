@@ -15,7 +15,6 @@ from __future__ import annotations
 
 import json
 import os
-import subprocess
 import sys
 
 import jax
@@ -238,31 +237,18 @@ def x64_worker(request):
     if not any("x64" in item.name for item in request.session.items):
         yield None
         return
-    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
-    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]))
-    proc = subprocess.Popen(
-        [sys.executable, os.path.abspath(__file__), *ROBOT_ENVS],
-        cwd=root,
-        env=env,
-        stdout=subprocess.PIPE,
-        stderr=subprocess.PIPE,
-        text=True,
-    )
+    from tests.conftest import start_worker, stop_workers  # not at the top: this file also runs as the worker
+
+    proc = start_worker(os.path.abspath(__file__), ROBOT_ENVS)
     yield proc
-    if proc.poll() is None:
-        proc.kill()
-        proc.wait()
+    stop_workers([proc])
 
 
 @pytest.fixture(scope="module")
 def x64_results(x64_worker):
-    out, err = x64_worker.communicate(timeout=900)
-    assert x64_worker.returncode == 0, err[-4000:]
-    results = {}
-    for line in out.splitlines():
-        if line.startswith("{"):
-            results.update(json.loads(line))
-    return results
+    from tests.conftest import worker_results
+
+    return worker_results(x64_worker, timeout=900)
 
 
 # ---- tests: static facts (no compile) --------------------------------------------------------------

@@ -7,25 +7,17 @@ conftest.py (two processes) at the beginning of the session.
 
 from __future__ import annotations
 
-import json
-
 import numpy as np
 import pytest
 
-from tests.conftest import SMOKE_ENVS
+from tests.conftest import SMOKE_ENVS, worker_results
 
 
 @pytest.fixture(scope="module")
 def smoke_results(smoke_worker):
     results = {}
     for proc in smoke_worker:
-        out, _ = proc.communicate(timeout=1500)
-        if proc.returncode != 0:
-            proc.err_file.seek(0)
-            pytest.fail(f"smoke worker {proc.args[2:]} exited {proc.returncode}:\n{proc.err_file.read()[-4000:]}")
-        for line in out.splitlines():
-            if line.startswith("{"):
-                results.update(json.loads(line))
+        results.update(worker_results(proc, timeout=1500))
     return results
 
 
