@@ -1,0 +1,68 @@
+#!/usr/bin/env bash
+# The GPU measurements of BENCHMARKS.md in as few long jobs as possible.
+#
+#   bash scripts/gpu_suite.sh envs     # env throughput at batch 64 and 1024 (BS=...), every MJX env
+#   bash scripts/gpu_suite.sh curves   # cheetah-vel GLOBEX + PEARL, paper preset, EP epochs (default 20)
+#   bash scripts/gpu_suite.sh combo    # both of the above in one job: the env programs compile while the
+#                                      # training runs, and the timed env pass runs alone afterwards
+#   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
+#                                      # (high), 5 and 20 seeds train phase only (highest)
+#
+# Results go to $OUT (default runs/gpu). Time limits (seconds) are environment variables, so the
+# whole job fits a fixed slot: PRE_LIMIT (parallel compile), ENVS_LIMIT (timed env pass), TLIM (training).
+#
+# Compiling one MJX scan program takes 13-30 s on an H100/H200 and the env benchmark has 17 per batch
+# size, so the envs part compiles them first in one process per env, side by side, into a persistent
+# compilation cache (those processes' timings are thrown away: they share the GPU), and only then runs
+# the timed benchmark alone, reading every program from that cache.
+set -u
+PART=${1:?usage: gpu_suite.sh envs|curves|combo|trainer}
+OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"
+export PYTHONUNBUFFERED=1
+CACHE=${CACHE:-/tmp/globex-jax-cache}
+ENVS=${ENVS:-"cheetah-vel cheetah-dir cheetah-vel-sparse ant-dir humanoid-dir hopper-rand-params walker-rand-params"}
+BS=${BS:-64,1024}; EP=${EP:-20}
+t0=$(date +%s)
+since() { echo "[$1 at $(( $(date +%s) - t0 )) s]" | tee -a "$OUT/suite.log"; }
+nvidia-smi -L 2>/dev/null | tee -a "$OUT/suite.log"
+
+env_compile() {  # phase 1, in the background; sets pids
+  pids=""
+  for e in $ENVS; do
+    JAX_COMPILATION_CACHE_DIR=$CACHE JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 XLA_PYTHON_CLIENT_PREALLOCATE=false \
+      timeout "${PRE_LIMIT:-330}" python -u -m experiments.speed envs --envs "$e" --batch-sizes "$BS" \
+      --steps 100 --repeats 1 --out '' > "/tmp/pre-$e.log" 2>&1 &
+    pids="$pids $!"
+  done
+}
+env_timed() {
+  JAX_COMPILATION_CACHE_DIR=$CACHE JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS=0 timeout "${ENVS_LIMIT:-240}" \
+    python -u -m experiments.speed envs --envs "${ENVS// /,}" --batch-sizes "$BS" --steps 100 --repeats 5 --out "$OUT/bench-envs.md" \
+    2>&1 | grep -v -i -e warp -e settotalmass | tee -a "$OUT/suite.log"
+}
+curves_start() {  # sets tpids
+  tpids=""
+  for a in globex pearl; do
+    XLA_PYTHON_CLIENT_MEM_FRACTION=.3 timeout "${TLIM:-540}" python -u -m experiments.train --env cheetah-vel \
+      --algo $a --preset paper --seeds 0 --epochs 200 --stop-after "$EP" --out "$OUT/cv-$a" --overwrite --quiet \
+      > "$OUT/cv-$a.log" 2>&1 &
+    tpids="$tpids $!"
+  done
+}
+
+case $PART in
+  envs) env_compile; wait $pids; since "env programs compiled"; env_timed; since "env pass done" ;;
+  curves) curves_start; wait $tpids; since "training done" ;;
+  combo) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; since "training done"
+         env_timed; since "env pass done" ;;
+  trainer)
+    timeout "${L1:-260}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
+      --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest"
+    timeout "${L2:-170}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1,5 --no-fused --repeats 1 \
+      --set matmul_precision=high --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
+    since "1 and 5 seeds, high"
+    timeout "${L3:-140}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
+      --phases train --repeats 1 --set grad_steps_per_epoch=200 --out "$OUT/bench-trainer.md" 2>&1 \
+      | grep -v -i warp | tee -a "$OUT/suite.log"; since "5 and 20 seeds, train phase" ;;
+  *) echo "unknown part $PART; one of envs, curves, combo, trainer" >&2; exit 2 ;;
+esac
