@@ -8,8 +8,10 @@
 #   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
 #                                      # (high), 5 and 20 seeds train phase only (highest)
 #
-# Results go to $OUT (default runs/gpu). Time limits (seconds) are environment variables, so the
-# whole job fits a fixed slot: PRE_LIMIT (parallel compile), ENVS_LIMIT (timed env pass), TLIM (training).
+# Results go to $OUT (default runs/gpu); training run dirs to $RUNS (default runs/, where --resume finds
+# them on a machine that stays up). PRESET (default paper) picks the training preset. Time limits
+# (seconds) are environment variables, so the whole job fits a fixed slot: PRE_LIMIT (parallel compile),
+# ENVS_LIMIT (timed env pass), TLIM (training), L1-L3 (the trainer parts).
 #
 # Compiling one MJX scan program takes 13-30 s on an H100/H200 and the env benchmark has 17 per batch
 # size, so the envs part compiles them first in one process per env, side by side, into a persistent
@@ -17,7 +19,7 @@
 # the timed benchmark alone, reading every program from that cache.
 set -u
 PART=${1:?usage: gpu_suite.sh envs|curves|combo|trainer}
-OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"
+OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"
 export PYTHONUNBUFFERED=1
 CACHE=${CACHE:-/tmp/globex-jax-cache}
 ENVS=${ENVS:-"cheetah-vel cheetah-dir cheetah-vel-sparse ant-dir humanoid-dir hopper-rand-params walker-rand-params"}
@@ -44,17 +46,20 @@ curves_start() {  # sets tpids
   tpids=""
   for a in globex pearl; do
     XLA_PYTHON_CLIENT_MEM_FRACTION=.3 timeout "${TLIM:-540}" python -u -m experiments.train --env cheetah-vel \
-      --algo $a --preset paper --seeds 0 --epochs 200 --stop-after "$EP" --out "$OUT/cv-$a" --overwrite --quiet \
+      --algo $a --preset "${PRESET:-paper}" --seeds 0 --epochs 200 --stop-after "$EP" --out "$RUNS/cv-$a" --overwrite --quiet \
       > "$OUT/cv-$a.log" 2>&1 &
     tpids="$tpids $!"
   done
 }
+curves_collect() {  # the learning curves next to the logs; the run dirs (checkpoints: ~1 GB a seed) stay in $RUNS
+  for a in globex pearl; do cp "$RUNS/cv-$a/metrics.jsonl" "$OUT/cv-$a.jsonl" 2>/dev/null; done
+}
 
 case $PART in
   envs) env_compile; wait $pids; since "env programs compiled"; env_timed; since "env pass done" ;;
-  curves) curves_start; wait $tpids; since "training done" ;;
-  combo) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; since "training done"
-         env_timed; since "env pass done" ;;
+  curves) curves_start; wait $tpids; curves_collect; since "training done" ;;
+  combo) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
+         since "training done"; env_timed; since "env pass done" ;;
   trainer)
     timeout "${L1:-260}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
       --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest"
