@@ -29,8 +29,12 @@ def env_names() -> list[str]:
     return sorted(_ENVS)
 
 
-def make_env(name: str) -> MetaEnv:
+def env_class(name: str) -> type[MetaEnv]:
     if name not in _ENVS:
         raise ValueError(f"env: unknown environment {name!r}; allowed: {', '.join(env_names())}")
     module, cls = _ENVS[name].split(":")
-    return getattr(importlib.import_module(module), cls)()
+    return getattr(importlib.import_module(module), cls)
+
+
+def make_env(name: str) -> MetaEnv:
+    return env_class(name)()

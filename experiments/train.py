@@ -24,6 +24,7 @@ import sys
 import time
 from importlib import metadata
 
+from envs.point_robot import PointRobot
 from globex_jax.config import PRESETS, Config, ConfigError, coerce_value, make_config
 
 # Used when a flag is not given; kept apart from argparse so that --resume can tell a given flag from a default.
@@ -356,7 +357,7 @@ def write_summary(exp, out: str, preset: str, states, rows_all: list[dict], timi
 
     cfg, specs = exp.cfg, exp.specs
     swept = [k for k, _ in specs[0].swept]
-    traj = exp.trajectories(states) if cfg.env in ("point-robot", "sparse-point-robot", "point-robot-oracle") else None
+    traj = exp.trajectories(states) if isinstance(exp.env, PointRobot) else None  # the Fig. 3 plot
     plot_paths = plots.write_plots(out, rows_all, swept, cfg.env, cfg.algo, traj)
     runs = []
     for spec in specs:

@@ -37,7 +37,8 @@ def test_one_tiny_epoch_trains(smoke_results, name):
 
 
 def test_every_registered_mjx_env_is_smoke_trained():
-    from envs.registry import env_names
+    from envs.mjx_base import MjxEnv
+    from envs.registry import env_class, env_names
 
-    pure_jax = {"point-robot", "sparse-point-robot", "point-robot-oracle"}  # trained by the other test modules
-    assert sorted(SMOKE_ENVS) == sorted(set(env_names()) - pure_jax)
+    mjx_envs = {name for name in env_names() if issubclass(env_class(name), MjxEnv)}
+    assert sorted(SMOKE_ENVS) == sorted(mjx_envs)
