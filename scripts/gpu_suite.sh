@@ -5,6 +5,8 @@
 #   bash scripts/gpu_suite.sh curves   # cheetah-vel GLOBEX + PEARL, paper preset, EP epochs (default 20)
 #   bash scripts/gpu_suite.sh combo    # both of the above in one job: the env programs compile while the
 #                                      # training runs, and the timed env pass runs alone afterwards
+#   bash scripts/gpu_suite.sh prefill  # combo without the timed env pass, which then runs alone as
+#   bash scripts/gpu_suite.sh timed    # (the next call, on the same warm machine, so the cache is still there)
 #   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
 #                                      # (high), 5 and 20 seeds train phase only (highest)
 #
@@ -18,7 +20,7 @@
 # compilation cache (those processes' timings are thrown away: they share the GPU), and only then runs
 # the timed benchmark alone, reading every program from that cache.
 set -u
-PART=${1:?usage: gpu_suite.sh envs|curves|combo|trainer}
+PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|trainer}
 OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"
 export PYTHONUNBUFFERED=1
 CACHE=${CACHE:-/tmp/globex-jax-cache}
@@ -58,6 +60,9 @@ curves_collect() {  # the learning curves next to the logs; the run dirs (checkp
 case $PART in
   envs) env_compile; wait $pids; since "env programs compiled"; env_timed; since "env pass done" ;;
   curves) curves_start; wait $tpids; curves_collect; since "training done" ;;
+  prefill) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
+           since "training done" ;;
+  timed) env_timed; since "env pass done" ;;
   combo) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
          since "training done"; env_timed; since "env pass done" ;;
   trainer)
@@ -69,5 +74,5 @@ case $PART in
     timeout "${L3:-140}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
       --phases train --repeats 1 --set grad_steps_per_epoch=200 --out "$OUT/bench-trainer.md" 2>&1 \
       | grep -v -i warp | tee -a "$OUT/suite.log"; since "5 and 20 seeds, train phase" ;;
-  *) echo "unknown part $PART; one of envs, curves, combo, trainer" >&2; exit 2 ;;
+  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, trainer" >&2; exit 2 ;;
 esac
