@@ -48,7 +48,7 @@ curves_start() {  # sets tpids
   tpids=""
   for a in globex pearl; do
     XLA_PYTHON_CLIENT_MEM_FRACTION=.3 timeout "${TLIM:-540}" python -u -m experiments.train --env cheetah-vel \
-      --algo $a --preset "${PRESET:-paper}" --seeds 0 --epochs 200 --stop-after "$EP" --out "$RUNS/cv-$a" --overwrite --quiet \
+      --algo $a --preset "${PRESET:-paper}" --seeds 0 --epochs 200 --stop-after "$EP" --set checkpoint_every="${CKPT_EVERY:-5}" --out "$RUNS/cv-$a" --overwrite --quiet \
       > "$OUT/cv-$a.log" 2>&1 &
     tpids="$tpids $!"
   done
