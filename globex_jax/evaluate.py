@@ -13,7 +13,7 @@ import jax.numpy as jnp
 
 from envs.base import take_task
 from globex_jax.distributions import product_of_gaussians
-from globex_jax.replay import transition_context
+from globex_jax.replay import empty_buffer, transition_context
 from globex_jax.rollout import Agent, make_episode_fn
 
 
@@ -21,16 +21,27 @@ def make_evaluate(agent: Agent):
     """evaluate(params, test_tasks, key) -> dict of per-task results (leading axis: test task)."""
     cfg = agent.cfg
     episode = make_episode_fn(agent, deterministic=True, auto_reset=False)
-    E, L = cfg.exploration_episodes, cfg.latent_dim
+    E, L, H = cfg.exploration_episodes, cfg.latent_dim, agent.env.episode_length
 
     def one_task(params, task, key):
-        k_explore, k_adapt = jax.random.split(key)
-        prior_mu, prior_var = jnp.zeros((L,)), jnp.ones((L,))
-        explore = jax.vmap(lambda k: episode(params, task, k, prior_mu, prior_var))(jax.random.split(k_explore, E))
-        ctx = transition_context(explore.transitions, agent.use_next_obs).reshape(E * agent.env.episode_length, -1)
-        mu_n, var_n = agent.nets.enc_g.apply(params["enc_g"], ctx)
-        post_mu, post_var = product_of_gaussians(mu_n, var_n, mask=explore.valid.reshape(-1))
-        adapt = episode(params, task, k_adapt, post_mu, post_var)
+        # Exploration and adaptation are two passes of one scan over the same E episode slots, so
+        # the episode body (the env step) is compiled once, not twice. The carry is the previous
+        # pass's episodes: none valid before the first pass, so its z_g posterior is the N(0, I)
+        # prior; the second pass takes the posterior of the exploration data and keeps slot 0 as
+        # the adaptation episode (slots 1..E-1 of that pass are computed and dropped).
+        def run_pass(explored, k):
+            transitions, valid = explored
+            ctx = transition_context(transitions, agent.use_next_obs).reshape(E * H, -1)
+            mu, var = product_of_gaussians(*agent.nets.enc_g.apply(params["enc_g"], ctx), mask=valid.reshape(-1))
+            eps = jax.vmap(lambda kk: episode(params, task, kk, mu, var))(jax.random.split(k, E))
+            return (eps.transitions, eps.valid), (eps, mu, var)
+
+        env = agent.env
+        none = (empty_buffer(E, H, env.obs_size, env.action_size, agent.nets.context_size).data, jnp.zeros((E, H)))
+        _, (passes, mus, vars_) = jax.lax.scan(run_pass, none, jax.random.split(key, 2))
+        explore = jax.tree.map(lambda x: x[0], passes)
+        adapt = jax.tree.map(lambda x: x[1, 0], passes)
+        prior_mu, prior_var, post_mu, post_var = mus[0], vars_[0], mus[1], vars_[1]
         return dict(
             adapt_return=adapt.episode_return,
             explore_return=explore.episode_return,  # [E]

@@ -146,26 +146,39 @@ class Trainer:
         episodes, each with z_g from the posterior of `context_batch` rows of that draw's prior data.
         """
         cfg, s, params = self.cfg, self.sizes, state.params
-        key, k_draw, k_prior, k_post = jax.random.split(state.key, 4)
-        D = cfg.tasks_per_epoch
+        key, k_draw, k_passes = jax.random.split(state.key, 3)
+        D, H, P, Q = cfg.tasks_per_epoch, s.H, s.prior_slots, s.posterior_slots
+        n = max(P, Q)
         draws = jax.random.randint(k_draw, (D,), 0, num_tasks(state.train_tasks))
         tasks = take_task(state.train_tasks, draws)
-        prior = self._prior_rows(params, tasks, jax.random.split(k_prior, D), s.prior_slots)
 
-        def posterior_task(task, rows, key):
-            def slot(i, k):
-                k_ctx, k_ep = jax.random.split(k)
-                c = transition_context(replay.sample_rows(rows, k_ctx, cfg.context_batch), self.use_next_obs)
-                mu, var = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
-                if cfg.first_posterior_from_prior:
-                    first = i == 0
-                    mu, var = jnp.where(first, 0.0, mu), jnp.where(first, 1.0, var)
-                return self.train_episode(params, task, k_ep, mu, var).transitions
+        # Both phases are passes of one scan over the same n episode slots per draw, so the
+        # episode body (the env step) is compiled once. The carry is each draw's prior rows
+        # [D, P * H] (zeros before the first pass, which uses the prior and ignores them).
+        # A pass runs all n slots; the prior pass keeps its first P, the posterior pass its first Q.
+        def run_pass(prior_rows, x):
+            phase, k = x
 
-            eps = jax.vmap(slot)(jnp.arange(s.posterior_slots), jax.random.split(key, s.posterior_slots))
-            return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps)
+            def per_task(task, rows, key):
+                def slot(i, k):
+                    k_ctx, k_ep = jax.random.split(k)
+                    c = transition_context(replay.sample_rows(rows, k_ctx, cfg.context_batch), self.use_next_obs)
+                    mu, var = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
+                    from_prior = (phase == 0) | (cfg.first_posterior_from_prior & (i == 0))
+                    mu, var = jnp.where(from_prior, 0.0, mu), jnp.where(from_prior, 1.0, var)
+                    return self.train_episode(params, task, k_ep, mu, var).transitions
 
-        post = jax.vmap(posterior_task)(tasks, prior, jax.random.split(k_post, D))
+                eps = jax.vmap(slot)(jnp.arange(n), jax.random.split(key, n))
+                return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps)
+
+            rows = jax.vmap(per_task)(tasks, prior_rows, jax.random.split(k, D))
+            return jax.tree.map(lambda x: x[:, : P * H], rows), rows
+
+        O, A, C = self.env.obs_size, self.env.action_size, self.context_size
+        none = replay.empty_buffer(D, P * H, O, A, C).data
+        _, passes = jax.lax.scan(run_pass, none, (jnp.arange(2), jax.random.split(k_passes, 2)))
+        prior = jax.tree.map(lambda x: x[0, :, : P * H], passes)
+        post = jax.tree.map(lambda x: x[1, :, : Q * H], passes)
 
         def write(bufs, x):
             rl, ctx, evicted = bufs
