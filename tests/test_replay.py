@@ -1,6 +1,7 @@
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from flax import struct
 
 from envs.base import EnvState
@@ -59,6 +60,38 @@ def test_context_buffer_replaced_by_last_draw(tiny):
         assert int(new.ctx.count[task]) == prior_rows
         np.testing.assert_array_equal(new.ctx.data.obs[task, :prior_rows], new.rl.data.obs[task, idx])
         np.testing.assert_array_equal(new.ctx.data.reward[task, :prior_rows], new.rl.data.reward[task, idx])
+
+
+@pytest.mark.parametrize("prior_steps,posterior_steps", [(40, 20), (20, 40)])
+def test_collection_with_unequal_prior_and_posterior_slots(prior_steps, posterior_steps):
+    """Both collection phases run as passes over max(prior, posterior) slots; each keeps only its own slots.
+
+    Every draw appends its prior rows then its posterior rows to the RL buffer, each slot a whole episode
+    (is_first at its start, nowhere else on the point robot), and its context buffer holds the prior rows.
+    """
+    from conftest import TinySetup
+
+    setup = TinySetup(prior_steps=prior_steps, posterior_steps=posterior_steps, tasks_per_epoch=1)
+    t, st = setup.trainer, setup.state
+    s = t.sizes
+    assert (s.prior_slots, s.posterior_slots) == (prior_steps // s.H, posterior_steps // s.H)
+    new = setup.collect(st)
+    per_draw = (s.prior_slots + s.posterior_slots) * s.H
+    assert int(new.env_steps - st.env_steps) == per_draw
+    grown = np.asarray(new.rl.count) - np.asarray(st.rl.count)
+    (task,) = np.flatnonzero(grown)
+    assert grown[task] == per_draw
+    idx = (int(st.rl.count[task]) + np.arange(per_draw)) % s.rl_capacity
+    rows = jax.tree.map(lambda d: np.asarray(d[task, idx]), new.rl.data)
+    starts = np.zeros(per_draw)
+    starts[:: s.H] = 1.0
+    np.testing.assert_array_equal(rows.is_first, starts)  # whole episodes, no empty slot kept
+    assert np.all(rows.reward < 0.0)  # point-robot rewards are -distance: every kept row was simulated
+    prior_rows = s.prior_slots * s.H
+    assert int(new.ctx.count[task]) == prior_rows
+    np.testing.assert_array_equal(new.ctx.data.obs[task, :prior_rows], rows.obs[:prior_rows])
+    # the posterior rows are new episodes, not a copy of the prior pass's slots
+    assert not np.array_equal(rows.action[prior_rows:prior_rows + s.H], rows.action[:s.H])
 
 
 class StopAtSeven(PointRobot):
