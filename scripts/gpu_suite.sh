@@ -57,14 +57,17 @@ curves_collect() {  # the learning curves next to the logs; the run dirs (checkp
   for a in globex pearl; do cp "$RUNS/cv-$a/metrics.jsonl" "$OUT/cv-$a.jsonl" 2>/dev/null; done
 }
 
+prefill() {  # the training curves, with the env programs compiling alongside into the cache
+  curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
+  since "training done"
+}
+
 case $PART in
   envs) env_compile; wait $pids; since "env programs compiled"; env_timed; since "env pass done" ;;
   curves) curves_start; wait $tpids; curves_collect; since "training done" ;;
-  prefill) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
-           since "training done" ;;
+  prefill) prefill ;;
   timed) env_timed; since "env pass done" ;;
-  combo) curves_start; env_compile; wait $pids; since "env programs compiled"; wait $tpids; curves_collect
-         since "training done"; env_timed; since "env pass done" ;;
+  combo) prefill; env_timed; since "env pass done" ;;
   trainer)
     timeout "${L1:-260}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
       --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest"
