@@ -167,7 +167,9 @@ def versions() -> str:
     import importlib.metadata as md
 
     pkgs = ["jax", "jaxlib", "mujoco", "mujoco-mjx", "brax"]
-    return ", ".join(f"{p} {md.version(p)}" for p in pkgs)
+    text = ", ".join(f"{p} {md.version(p)}" for p in pkgs)
+    flags = os.environ.get("XLA_FLAGS", "").strip()
+    return text + (f"; XLA_FLAGS `{flags}`" if flags else "")
 
 
 def git_commit() -> str:

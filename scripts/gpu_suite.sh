@@ -7,6 +7,9 @@
 #                                      # training runs, and the timed env pass runs alone afterwards
 #   bash scripts/gpu_suite.sh prefill  # combo without the timed env pass, which then runs alone as
 #   bash scripts/gpu_suite.sh timed    # (the next call, on the same warm machine, so the cache is still there)
+#   bash scripts/gpu_suite.sh autotune # train phase alone at 1 seed, compile and speed, with XLA's GEMM autotuner on
+#                                      # (default) and off (--xla_gpu_autotune_level=0): is autotuning the ~50 s of
+#                                      # the first compile in a process (BENCHMARKS.md, fifth session)?
 #   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
 #                                      # (high), 5 and 20 seeds train phase only (highest)
 #
@@ -20,7 +23,7 @@
 # compilation cache (those processes' timings are thrown away: they share the GPU), and only then runs
 # the timed benchmark alone, reading every program from that cache.
 set -u
-PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|trainer}
+PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|autotune|trainer}
 OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"
 export PYTHONUNBUFFERED=1
 CACHE=${CACHE:-/tmp/globex-jax-cache}
@@ -77,5 +80,11 @@ case $PART in
     timeout "${L3:-140}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
       --phases train --repeats 1 --set grad_steps_per_epoch=200 --out "$OUT/bench-trainer.md" 2>&1 \
       | grep -v -i warp | tee -a "$OUT/suite.log"; since "5 and 20 seeds, train phase" ;;
-  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, trainer" >&2; exit 2 ;;
+  autotune)
+    for flags in "" "--xla_gpu_autotune_level=0"; do
+      XLA_FLAGS="$flags" timeout "${L4:-150}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 \
+        --no-fused --phases train --repeats 2 --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
+      since "train phase, XLA_FLAGS='$flags'"
+    done ;;
+  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer" >&2; exit 2 ;;
 esac

@@ -33,3 +33,11 @@ def test_bad_seed_counts_exit_2(text, capsys):
 def test_bad_field_exits_2(capsys):
     assert speed.main(["trainer", "--env", "point-robot", "--set", "matmul_precision=low", "--out", ""]) == 2
     assert "matmul_precision" in capsys.readouterr().err
+
+
+def test_versions_line_records_xla_flags(monkeypatch):
+    """A table taken with XLA flags (autotuning off, say) must say so next to its versions."""
+    monkeypatch.delenv("XLA_FLAGS", raising=False)
+    assert "XLA_FLAGS" not in speed.versions()
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=0")
+    assert speed.versions().endswith("XLA_FLAGS `--xla_gpu_autotune_level=0`")
