@@ -21,8 +21,9 @@ runs them), the compile time of the fused epoch with the persistent compilation
 cache off; the epoch's wall time, and its split into collect / train / eval from
 the trainer's own phases (`Trainer.collect`, `Trainer.train`,
 `Trainer.eval_metrics`) jitted and vmapped separately; training steps per
-second; the train phase's FLOP/s from XLA's `cost_analysis()` of the compiled
-phase, against two matmul ceilings measured in the same process at the same
+second; the train phase's FLOP/s from XLA's `cost_analysis()` of the lowered
+phase (every dot as traced; the compiled program's count, which depends on
+the backend, is printed beside it), against two matmul ceilings measured in the same process at the same
 precision (an N^3 float32 matmul, and the step's own widest shape, e.g.
 [seeds, 4096, 300] x [seeds, 300, 300]); env steps per second in collection;
 peak device memory; and the projected full run (init + compile + epochs x
@@ -295,22 +296,29 @@ def _report(title: str, lines: list[str], rows: list[str], out: str) -> None:
 # ------------------------------------------------------------------ trainer
 
 
-def _flops(compiled) -> float:
-    ca = compiled.cost_analysis()
+def _flops(stage) -> float:
+    """XLA's flop count of a `jax.stages.Lowered` (the HLO as traced, before the backend's
+    optimisation) or `Compiled` (as optimised for the backend)."""
+    ca = stage.cost_analysis()
     if isinstance(ca, (list, tuple)):  # older jax: one dict per computation
         ca = ca[0]
     return float(ca.get("flops", 0.0)) if ca else 0.0
 
 
-def loop_body_counted_once() -> bool:
-    """Whether this backend's XLA cost analysis counts a while loop's body once, not once per trip.
+def loop_body_counted_once(compiled: bool = False) -> bool:
+    """Whether XLA's cost analysis (of the lowered HLO, or of the compiled program) counts a while
+    loop's body once, not once per trip.
 
     Probed on a scan of 8 matmuls against one matmul (both compile in milliseconds).
     """
     x = jnp.ones((64, 64))
-    one = _flops(jax.jit(lambda a: a @ a).lower(x).compile())
-    loop = jax.jit(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0]).lower(x).compile()
-    return _flops(loop) < 4 * one
+
+    def count(fn):
+        lowered = jax.jit(fn).lower(x)
+        return _flops(lowered.compile() if compiled else lowered)
+
+    one = count(lambda a: a @ a)
+    return count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0]) < 4 * one
 
 
 def _best_s(fn, *args, repeats: int, chain: int = 1) -> float:
@@ -391,7 +399,7 @@ def _progress(msg: str) -> None:
     print(f"  {msg}", file=sys.stderr, flush=True)
 
 
-def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
+def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool], fused: bool,
                   phases=("collect", "train", "eval")) -> TrainerFigures:
     """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
     from globex_jax.run import Experiment, _placed, make_specs
@@ -421,9 +429,12 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
             epoch_s = min(epoch_s, dt)
             _progress(f"fused epoch {dt:.3f} s")
 
-    def compile_phase(fn, *args):
+    lowered = {}
+
+    def compile_phase(name, fn, *args):
         t = time.perf_counter()
-        c = jax.jit(fn, donate_argnums=0).lower(*args).compile()
+        lowered[name] = jax.jit(fn, donate_argnums=0).lower(*args)
+        c = lowered[name].compile()
         return c, time.perf_counter() - t
 
     nan = float("nan")
@@ -434,11 +445,18 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: bool, fused: bool,
     )
     compiled, compile_times = {}, {}
     for name in phases:
-        compiled[name], compile_times[name] = compile_phase(programs[name][0], *programs[name][1])
+        compiled[name], compile_times[name] = compile_phase(name, programs[name][0], *programs[name][1])
         _progress(f"{name} compiled in {compile_times[name]:.1f} s")
-    flops = _flops(compiled["train"]) if "train" in compiled else nan
-    if once:
-        flops *= cfg.grad_steps_per_epoch
+    # The table's count is the lowered HLO's: every dot as traced, the same on every backend. The
+    # compiled program's count depends on the backend (on a GPU its matmuls are library calls) and
+    # is printed beside it.
+    flops = nan
+    if "train" in compiled:
+        G = cfg.grad_steps_per_epoch
+        flops = _flops(lowered["train"]) * (G if once[0] else 1)
+        flops_compiled = _flops(compiled["train"]) * (G if once[1] else 1)
+        _progress(f"train phase GFLOP per step and seed: {flops / G / n_seeds / 1e9:.2f} (lowered HLO), "
+                  f"{flops_compiled / G / n_seeds / 1e9:.2f} (compiled for {jax.devices()[0].platform})")
     best = {name: float("inf") for name in phases}
     for i in range(repeats + 1):  # the first round warms up (first executions allocate)
         for name in phases:
@@ -495,7 +513,7 @@ def run_trainer(args) -> int:
     prec = cfg.matmul_precision
     widest = max(cfg.rl_hidden)
     rows_step = cfg.meta_batch * cfg.batch_size
-    once = loop_body_counted_once()
+    once = (loop_body_counted_once(compiled=False), loop_body_counted_once(compiled=True))
     # an 8192^3 float32 product takes many seconds on a CPU
     n = args.ceiling_size or (1024 if jax.devices()[0].platform == "cpu" else 8192)
     big = matmul_ceiling((1, n, n, n), prec)
@@ -539,11 +557,11 @@ def run_trainer(args) -> int:
         + "; ".join(shapes),
         "- epoch s: best of {r} fused epochs (collect + train + eval, one program); collect/train/eval s: best of "
         "{r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
-        "updates every vmapped seed); GFLOP/step: per seed, from the compiled train phase's cost_analysis()"
-        "{once}; projected run: init + compile + epochs x epoch s; peak GiB: device peak_bytes_in_use of the "
+        "updates every vmapped seed); GFLOP/step: per seed, from the train phase's cost_analysis() on its "
+        "lowered HLO (as traced, before backend optimisation){once}; projected run: init + compile + epochs x epoch s; peak GiB: device peak_bytes_in_use of the "
         "process so far (n/a on CPU)".format(
             r=args.repeats,
-            once=" (which counts the scan's body once, so times grad_steps_per_epoch)" if once else "",
+            once=" (which counts the scan's body once, so times grad_steps_per_epoch)" if once[0] else "",
         ),
     ]
     _report(f"trainer: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)

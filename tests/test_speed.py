@@ -12,16 +12,40 @@ def test_matmul_ceiling_is_a_rate():
     assert speed.matmul_ceiling((2, 64, 32, 32), "highest", repeats=1) > 0
 
 
-def test_cost_analysis_probe_matches_a_scan():
+@pytest.mark.parametrize("compiled", [False, True])
+def test_cost_analysis_probe_matches_a_scan(compiled):
     """The probe's answer predicts how a scan of 4 products is counted against one product."""
     import jax
 
+    def count(fn, x):
+        lowered = jax.jit(fn).lower(x)
+        return speed._flops(lowered.compile() if compiled else lowered)
+
     x = jnp.ones((32, 32))
-    one = speed._flops(jax.jit(lambda a: a @ a).lower(x).compile())
-    scan = speed._flops(jax.jit(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=4)[0])
-                        .lower(x).compile())
+    one = count(lambda a: a @ a, x)
+    scan = count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=4)[0], x)
     assert one > 0
-    assert (scan < 2 * one) == speed.loop_body_counted_once()
+    assert (scan < 2 * one) == speed.loop_body_counted_once(compiled=compiled)
+
+
+def test_train_phase_flops_are_grad_steps_times_one_update():
+    """The table's count (lowered train phase, scaled by the probe) equals G updates' worth of flops."""
+    import jax
+
+    from globex_jax.config import make_config
+    from globex_jax.run import Experiment, make_specs
+
+    G = 3
+    cfg = make_config("point-robot", "globex", "tiny", dict(grad_steps_per_epoch=G))
+    exp = Experiment(cfg, make_specs([0], {}))
+    state = jax.tree.map(lambda x: x[0], exp.init_state())
+    hyper = jax.tree.map(lambda x: x[0], exp.hyper)
+    tr = exp.trainer
+    phase = speed._flops(jax.jit(tr.train).lower(state, hyper))
+    phase *= G if speed.loop_body_counted_once() else 1
+    one = speed._flops(jax.jit(lambda s, h: tr.update(s, h, jax.random.PRNGKey(0))).lower(state, hyper))
+    assert one > 0
+    assert phase == pytest.approx(G * one, rel=0.05)
 
 
 @pytest.mark.parametrize("text", ["", "0", "1,x", "-1"])
