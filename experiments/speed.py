@@ -23,8 +23,8 @@ the trainer's own phases (`Trainer.collect`, `Trainer.train`,
 `Trainer.eval_metrics`) jitted and vmapped separately; training steps per
 second; the train phase's FLOP/s from XLA's `cost_analysis()` of the lowered
 phase (every dot as traced; the compiled program's count, which depends on
-the backend, is printed beside it), against two matmul ceilings measured in the same process at the same
-precision (an N^3 float32 matmul, and the step's own widest shape, e.g.
+the backend, is printed beside it), against two matmul ceilings measured in
+the same process at the same precision (an N^3 float32 matmul, and the step's own widest shape, e.g.
 [seeds, 4096, 300] x [seeds, 300, 300]); env steps per second in collection;
 peak device memory; and the projected full run (init + compile + epochs x
 epoch time).
@@ -558,8 +558,8 @@ def run_trainer(args) -> int:
         "- epoch s: best of {r} fused epochs (collect + train + eval, one program); collect/train/eval s: best of "
         "{r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
         "updates every vmapped seed); GFLOP/step: per seed, from the train phase's cost_analysis() on its "
-        "lowered HLO (as traced, before backend optimisation){once}; projected run: init + compile + epochs x epoch s; peak GiB: device peak_bytes_in_use of the "
-        "process so far (n/a on CPU)".format(
+        "lowered HLO (as traced, before backend optimisation){once}; projected run: init + compile + epochs x "
+        "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(
             r=args.repeats,
             once=" (which counts the scan's body once, so times grad_steps_per_epoch)" if once[0] else "",
         ),
