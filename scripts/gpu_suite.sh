@@ -11,19 +11,24 @@
 #                                      # (default) and off (--xla_gpu_autotune_level=0): is autotuning the ~50 s of
 #                                      # the first compile in a process (BENCHMARKS.md, fifth session)?
 #   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
-#                                      # (high), 5 and 20 seeds train phase only (highest)
+#                                      # (high), 5 and 20 seeds train phase only (highest); about 14 min in all
+#                                      # (measured on an H100 in the fifth session: 1 seed fused + phases ~4 min,
+#                                      # each unfused seed count ~3 min), so one call can't hold it; run its
+#                                      # three steps as trainer1, trainer2 and trainer3, one call each
+#   bash scripts/gpu_suite.sh precision  # point-robot, PRESET (paper), 5 seeds vmapped, EPP epochs (default 50),
+#                                      # matmul_precision highest and high side by side (learning, not timing)
 #
 # Results go to $OUT (default runs/gpu); training run dirs to $RUNS (default runs/, where --resume finds
 # them on a machine that stays up). PRESET (default paper) picks the training preset. Time limits
 # (seconds) are environment variables, so the whole job fits a fixed slot: PRE_LIMIT (parallel compile),
-# ENVS_LIMIT (timed env pass), TLIM (training), L1-L3 (the trainer parts).
+# ENVS_LIMIT (timed env pass), TLIM (training), L1-L4 (the trainer and autotune parts), PLIM (precision).
 #
 # Compiling one MJX scan program takes 13-30 s on an H100/H200 and the env benchmark has 17 per batch
 # size, so the envs part compiles them first in one process per env, side by side, into a persistent
 # compilation cache (those processes' timings are thrown away: they share the GPU), and only then runs
 # the timed benchmark alone, reading every program from that cache.
 set -u
-PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|autotune|trainer}
+PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|autotune|trainer|trainer1|trainer2|trainer3|precision}
 OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"
 export PYTHONUNBUFFERED=1
 CACHE=${CACHE:-/tmp/globex-jax-cache}
@@ -71,20 +76,34 @@ case $PART in
   prefill) prefill ;;
   timed) env_timed; since "env pass done" ;;
   combo) prefill; env_timed; since "env pass done" ;;
-  trainer)
-    timeout "${L1:-260}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
-      --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest"
-    timeout "${L2:-170}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1,5 --no-fused --repeats 1 \
+  trainer) bash "$0" trainer1; bash "$0" trainer2; bash "$0" trainer3 ;;
+  trainer1)
+    timeout "${L1:-300}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
+      --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest" ;;
+  trainer2)
+    timeout "${L2:-420}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1,5 --no-fused --repeats 1 \
       --set matmul_precision=high --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
-    since "1 and 5 seeds, high"
-    timeout "${L3:-140}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
+    since "1 and 5 seeds, high" ;;
+  trainer3)
+    timeout "${L3:-300}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
       --phases train --repeats 1 --set grad_steps_per_epoch=200 --out "$OUT/bench-trainer.md" 2>&1 \
       | grep -v -i warp | tee -a "$OUT/suite.log"; since "5 and 20 seeds, train phase" ;;
+  precision)
+    ppids=""
+    for prec in highest high; do
+      XLA_PYTHON_CLIENT_MEM_FRACTION=.4 timeout "${PLIM:-480}" python -u -m experiments.train --env point-robot \
+        --algo globex --preset "${PRESET:-paper}" --seeds 0,1,2,3,4 --epochs "${EPP:-50}" --set matmul_precision=$prec \
+        --set eval_every=5 --out "$RUNS/pr-$prec" --overwrite --quiet > "$OUT/pr-$prec.log" 2>&1 &
+      ppids="$ppids $!"
+    done
+    wait $ppids
+    for prec in highest high; do cp "$RUNS/pr-$prec/metrics.jsonl" "$OUT/pr-$prec.jsonl" 2>/dev/null; done
+    since "point-robot, 5 seeds, highest and high" ;;
   autotune)
     for flags in "" "--xla_gpu_autotune_level=0"; do
       XLA_FLAGS="$flags" timeout "${L4:-150}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 \
         --no-fused --phases train --repeats 2 --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
       since "train phase, XLA_FLAGS='$flags'"
     done ;;
-  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer" >&2; exit 2 ;;
+  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer, trainer1-3, precision" >&2; exit 2 ;;
 esac
