@@ -24,8 +24,9 @@ the trainer's own phases (`Trainer.collect`, `Trainer.train`,
 second; the train phase's FLOP/s from XLA's `cost_analysis()` of the lowered
 phase (every dot as traced; the compiled program's count, which depends on
 the backend, is printed beside it), against two matmul ceilings measured in
-the same process at the same precision (an N^3 float32 matmul, and the step's own widest shape, e.g.
-[seeds, 4096, 300] x [seeds, 300, 300]); env steps per second in collection;
+the same process at the same precision (an N^3 float32 matmul, and the
+step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]); env
+steps per second in collection;
 peak device memory; and the projected full run (init + compile + epochs x
 epoch time).
 """
@@ -305,6 +306,12 @@ def _flops(stage) -> float:
     return float(ca.get("flops", 0.0)) if ca else 0.0
 
 
+def flop_count(fn, *args, compiled: bool = False) -> float:
+    """XLA's flop count of jit(fn) at args: of its lowered HLO, or of the program compiled for this backend."""
+    lowered = jax.jit(fn).lower(*args)
+    return _flops(lowered.compile() if compiled else lowered)
+
+
 def loop_body_counted_once(compiled: bool = False) -> bool:
     """Whether XLA's cost analysis (of the lowered HLO, or of the compiled program) counts a while
     loop's body once, not once per trip.
@@ -312,13 +319,9 @@ def loop_body_counted_once(compiled: bool = False) -> bool:
     Probed on a scan of 8 matmuls against one matmul (both compile in milliseconds).
     """
     x = jnp.ones((64, 64))
-
-    def count(fn):
-        lowered = jax.jit(fn).lower(x)
-        return _flops(lowered.compile() if compiled else lowered)
-
-    one = count(lambda a: a @ a)
-    return count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0]) < 4 * one
+    one = flop_count(lambda a: a @ a, x, compiled=compiled)
+    loop = flop_count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0], x, compiled=compiled)
+    return loop < 4 * one
 
 
 def _best_s(fn, *args, repeats: int, chain: int = 1) -> float:

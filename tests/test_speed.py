@@ -17,13 +17,10 @@ def test_cost_analysis_probe_matches_a_scan(compiled):
     """The probe's answer predicts how a scan of 4 products is counted against one product."""
     import jax
 
-    def count(fn, x):
-        lowered = jax.jit(fn).lower(x)
-        return speed._flops(lowered.compile() if compiled else lowered)
-
     x = jnp.ones((32, 32))
-    one = count(lambda a: a @ a, x)
-    scan = count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=4)[0], x)
+    one = speed.flop_count(lambda a: a @ a, x, compiled=compiled)
+    scan = speed.flop_count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=4)[0], x,
+                            compiled=compiled)
     assert one > 0
     assert (scan < 2 * one) == speed.loop_body_counted_once(compiled=compiled)
 
@@ -41,9 +38,9 @@ def test_train_phase_flops_are_grad_steps_times_one_update():
     state = jax.tree.map(lambda x: x[0], exp.init_state())
     hyper = jax.tree.map(lambda x: x[0], exp.hyper)
     tr = exp.trainer
-    phase = speed._flops(jax.jit(tr.train).lower(state, hyper))
+    phase = speed.flop_count(tr.train, state, hyper)
     phase *= G if speed.loop_body_counted_once() else 1
-    one = speed._flops(jax.jit(lambda s, h: tr.update(s, h, jax.random.PRNGKey(0))).lower(state, hyper))
+    one = speed.flop_count(lambda s, h: tr.update(s, h, jax.random.PRNGKey(0)), state, hyper)
     assert one > 0
     assert phase == pytest.approx(G * one, rel=0.05)
 
