@@ -70,6 +70,13 @@ prefill() {  # the training curves, with the env programs compiling alongside in
   since "training done"
 }
 
+speed_trainer() {  # LIMIT LABEL ARGS...: one `speed trainer` run on cheetah-vel, its table appended to $OUT
+  local limit=$1 label=$2; shift 2
+  timeout "$limit" python -u -m experiments.speed trainer --env cheetah-vel "$@" --out "$OUT/bench-trainer.md" \
+    2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
+  since "$label"
+}
+
 case $PART in
   envs) env_compile; wait $pids; since "env programs compiled"; env_timed; since "env pass done" ;;
   curves) curves_start; wait $tpids; curves_collect; since "training done" ;;
@@ -77,17 +84,11 @@ case $PART in
   timed) env_timed; since "env pass done" ;;
   combo) prefill; env_timed; since "env pass done" ;;
   trainer) bash "$0" trainer1; bash "$0" trainer2; bash "$0" trainer3 ;;
-  trainer1)
-    timeout "${L1:-300}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 --repeats 1 \
-      --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"; since "1 seed, highest" ;;
-  trainer2)
-    timeout "${L2:-420}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1,5 --no-fused --repeats 1 \
-      --set matmul_precision=high --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
-    since "1 and 5 seeds, high" ;;
-  trainer3)
-    timeout "${L3:-300}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 5,20 --no-fused \
-      --phases train --repeats 1 --set grad_steps_per_epoch=200 --out "$OUT/bench-trainer.md" 2>&1 \
-      | grep -v -i warp | tee -a "$OUT/suite.log"; since "5 and 20 seeds, train phase" ;;
+  trainer1) speed_trainer "${L1:-300}" "1 seed, highest" --seeds 1 --repeats 1 ;;
+  trainer2) speed_trainer "${L2:-420}" "1 and 5 seeds, high" --seeds 1,5 --no-fused --repeats 1 \
+              --set matmul_precision=high ;;
+  trainer3) speed_trainer "${L3:-300}" "5 and 20 seeds, train phase" --seeds 5,20 --no-fused --phases train \
+              --repeats 1 --set grad_steps_per_epoch=200 ;;
   precision)
     ppids=""
     for prec in highest high; do
@@ -101,9 +102,8 @@ case $PART in
     since "point-robot, 5 seeds, highest and high" ;;
   autotune)
     for flags in "" "--xla_gpu_autotune_level=0"; do
-      XLA_FLAGS="$flags" timeout "${L4:-150}" python -u -m experiments.speed trainer --env cheetah-vel --seeds 1 \
-        --no-fused --phases train --repeats 2 --out "$OUT/bench-trainer.md" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
-      since "train phase, XLA_FLAGS='$flags'"
+      XLA_FLAGS="$flags" speed_trainer "${L4:-150}" "train phase, XLA_FLAGS='$flags'" --seeds 1 --no-fused \
+        --phases train --repeats 2
     done ;;
   *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer, trainer1-3, precision" >&2; exit 2 ;;
 esac
