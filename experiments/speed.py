@@ -347,7 +347,7 @@ def matmul_ceiling(shape: tuple[int, int, int, int], precision: str, repeats: in
     a = jax.random.normal(ka, (b, m, k), jnp.float32)
     w = jax.random.normal(kb, (b, k, n), jnp.float32) / np.sqrt(k)
     flop = 2.0 * b * m * k * n
-    iters = max(1, int(2e11 // flop))  # each timed call does >= ~0.2 TFLOP
+    iters = min(4096, max(1, int(2e11 // flop)))  # each timed call does >= ~0.2 TFLOP (tiny shapes: 4096 products)
     mm = lambda x: jnp.matmul(x, w, precision=precision)  # noqa: E731
     if k == n and iters > 1:
         fn = jax.jit(lambda x: jax.lax.fori_loop(0, iters, lambda _, c: mm(c), x))
@@ -571,6 +571,170 @@ def run_trainer(args) -> int:
     return 0
 
 
+# ------------------------------------------------------------------ profile
+
+MATMUL_MARKS = ("gemm", "cublas", "cutlass", "xmma", "matmul", "dot")
+
+
+def op_kind(name: str) -> str:
+    """A coarse kind for a device kernel or HLO op name: matmul, copy or fusion/other."""
+    low = name.lower()
+    if any(m in low for m in MATMUL_MARKS):
+        return "matmul"
+    if "memcpy" in low or "memset" in low or low.startswith(("copy", "dynamic-update-slice")):
+        return "copy"
+    return "fusion/other"
+
+
+def hlo_op_names(hlo_text: str) -> dict[str, str]:
+    """Instruction name -> source op_name from an optimised HLO module's text (where it has one)."""
+    names = {}
+    for line in hlo_text.splitlines():
+        line = line.strip()
+        if line.startswith("ROOT "):
+            line = line[5:]
+        if not line.startswith("%") or " = " not in line or 'op_name="' not in line:
+            continue
+        inst = line[1:line.index(" = ")]
+        names[inst] = line.split('op_name="', 1)[1].split('"', 1)[0]
+    return names
+
+
+def kernel_table(trace: dict, runs: int) -> tuple[list[dict], dict]:
+    """Aggregate the kernels of a profiler trace (`*.trace.json.gz`, Chrome trace format).
+
+    Kernels are the complete ('X') events carrying an `hlo_op` argument on a device process
+    (process name with '/device:'), or, where the trace has none (a CPU run), on the host.
+    Returns one row per (hlo_op, kernel name), longest total first, each with its count and
+    total microseconds divided by `runs`, and a summary: busy microseconds per run (the union of
+    the kernels' intervals, so overlapping streams are not counted twice) and the span from the
+    first kernel's start to the last one's end, per run.
+    """
+    procs = {e["pid"]: e.get("args", {}).get("name", "") for e in trace.get("traceEvents", [])
+             if e.get("ph") == "M" and e.get("name") == "process_name"}
+    events = [e for e in trace.get("traceEvents", [])
+              if e.get("ph") == "X" and "hlo_op" in (e.get("args") or {}) and "dur" in e]
+    device = [e for e in events if "/device:" in procs.get(e["pid"], "")]
+    events = device or events
+    rows: dict[tuple[str, str], dict] = {}
+    for e in events:
+        key = (e["args"]["hlo_op"], e["name"])
+        r = rows.setdefault(key, dict(hlo_op=key[0], kernel=key[1], count=0, us=0.0))
+        r["count"] += 1
+        r["us"] += float(e["dur"])
+    out = sorted(rows.values(), key=lambda r: -r["us"])
+    for r in out:
+        r["count"] /= runs
+        r["us"] /= runs
+    spans = sorted((float(e["ts"]), float(e["ts"]) + float(e["dur"])) for e in events)
+    busy, end = 0.0, -np.inf
+    for s, t in spans:
+        if t > end:
+            busy += t - max(s, end)
+            end = t
+    summary = dict(
+        kernels=len(events) / runs,
+        busy_us=busy / runs,
+        span_us=(spans[-1][1] - spans[0][0]) / runs if spans else 0.0,
+        device=bool(device),
+    )
+    return out, summary
+
+
+def _latest_trace(trace_dir: str) -> dict:
+    import glob
+    import gzip
+    import json
+
+    files = sorted(glob.glob(os.path.join(trace_dir, "plugins", "profile", "*", "*.trace.json.gz")),
+                   key=os.path.getmtime)
+    if not files:
+        raise ValueError(f"no *.trace.json.gz under {trace_dir}/plugins/profile")
+    with gzip.open(files[-1], "rb") as f:
+        return json.load(f)
+
+
+def run_profile(args) -> int:
+    """Compile one phase, time it, run it under the JAX profiler and print where the device time goes."""
+    from envs.registry import make_env
+    from experiments.train import parse_overrides
+    from globex_jax.config import make_config, validate
+    from globex_jax.run import Experiment, _placed, make_specs
+
+    if args.phase not in ("collect", "train", "eval"):
+        raise ValueError(f"--phase: one of collect, train, eval; got {args.phase!r}")
+    if args.runs < 1 or args.top < 1:
+        raise ValueError("--runs and --top: positive integers")
+    env = make_env(args.env)
+    cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
+                      episode_length=env.episode_length)
+    validate(cfg, env)
+    jax.config.update("jax_enable_compilation_cache", False)
+    seeds = int(args.seeds)
+    exp = Experiment(cfg, make_specs(list(range(seeds)), {}), env)
+    tr = exp.trainer
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(exp.init_state())
+    init_s = time.perf_counter() - t0
+    placed = _placed(states)
+    fn, fargs = dict(
+        collect=(jax.vmap(tr.collect), (placed,)),
+        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, exp.hyper)),
+        eval=(jax.vmap(tr.eval_metrics), (placed,)),
+    )[args.phase]
+    t0 = time.perf_counter()
+    lowered = jax.jit(fn).lower(*fargs)
+    compiled = lowered.compile()
+    compile_s = time.perf_counter() - t0
+    call_args = (states, exp.hyper) if args.phase == "train" else (states,)
+    wall_s = _best_s(compiled, *call_args, repeats=args.repeats)
+    os.makedirs(args.trace_dir, exist_ok=True)
+    with open(os.path.join(args.trace_dir, f"{args.phase}.hlo.txt"), "w") as f:
+        f.write(compiled.as_text())
+    with jax.profiler.trace(args.trace_dir):
+        for _ in range(args.runs):
+            out = compiled(*call_args)
+        jax.block_until_ready(out)
+    rows, summary = kernel_table(_latest_trace(args.trace_dir), args.runs)
+    sources = hlo_op_names(compiled.as_text())
+    steps = cfg.grad_steps_per_epoch if args.phase == "train" else 1
+    per = "step" if args.phase == "train" else "run"
+    kinds: dict[str, list[float]] = {}
+    for r in rows:
+        k = kinds.setdefault(op_kind(r["kernel"] + " " + r["hlo_op"]), [0.0, 0.0])
+        k[0] += r["count"] / steps
+        k[1] += r["us"] / steps
+    busy = summary["busy_us"] / steps
+    table = [f"| kind | kernels / {per} | us / {per} | % of busy |", "|---|---|---|---|"]
+    table += [f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
+              for k, (c, u) in sorted(kinds.items(), key=lambda kv: -kv[1][1])]
+    top = [f"| hlo op | kernel | kind | calls / {per} | us / {per} | % of busy | source op |", "|---|---|---|---|---|---|---|"]
+    for r in rows[: args.top]:
+        src = sources.get(r["hlo_op"], "")
+        top.append(
+            f"| {r['hlo_op']} | {r['kernel'][:60]} | {op_kind(r['kernel'] + ' ' + r['hlo_op'])} "
+            f"| {r['count'] / steps:.2f} | {r['us'] / steps:.1f} | {100 * r['us'] / steps / max(busy, 1e-9):.1f} "
+            f"| {src[-90:]} |"
+        )
+    command = "python -m experiments.speed " + " ".join(args.argv)
+    lines = [
+        f"- versions: {versions()}",
+        f"- command: `{command}`; git commit: {git_commit()}",
+        f"- {cfg.env} {cfg.algo}, preset {args.preset}, {seeds} seed(s), matmul_precision {cfg.matmul_precision}, "
+        f"phase {args.phase}" + (f" ({steps} gradient steps)" if args.phase == "train" else ""),
+        f"- init {init_s:.1f} s; phase compile {compile_s:.1f} s (persistent cache off); unprofiled wall "
+        f"{wall_s:.4f} s a run (best of {args.repeats}), {1e6 * wall_s / steps:.1f} us a {per}",
+        f"- profiled ({args.runs} run(s)): {summary['kernels'] / steps:.1f} kernels a {per}, "
+        f"{'device' if summary['device'] else 'host'} busy {busy:.1f} us a {per} "
+        f"({100 * busy * steps / max(1e6 * wall_s, 1e-9):.0f}% of the unprofiled wall), "
+        f"span {summary['span_us'] / steps:.1f} us a {per}",
+        f"- trace and optimised HLO in `{args.trace_dir}`",
+    ]
+    print("\n".join(lines + [""] + table + [""] + top), flush=True)
+    _report(f"profile: {datetime.date.today().isoformat()}, {machine()}", lines, table + [""] + top, args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.speed", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -606,6 +770,21 @@ def build_parser() -> argparse.ArgumentParser:
                    help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
     p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
     p.set_defaults(func=run_trainer)
+
+    p = sub.add_parser("profile", help="where one phase's device time goes: kernels from the JAX profiler")
+    p.add_argument("--env", default="cheetah-vel", help="environment name")
+    p.add_argument("--algo", default="globex", help="globex or pearl")
+    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+    p.add_argument("--seeds", default="1", help="number of vmapped seeds")
+    p.add_argument("--phase", default="train", help="collect, train or eval")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override a config field, e.g. grad_steps_per_epoch=50; repeatable")
+    p.add_argument("--repeats", type=int, default=3, help="unprofiled timed runs, best kept")
+    p.add_argument("--runs", type=int, default=1, help="runs under the profiler")
+    p.add_argument("--top", type=int, default=30, help="kernels listed")
+    p.add_argument("--trace-dir", default="runs/profile", help="where the trace and the optimised HLO go")
+    p.add_argument("--out", default="", help="markdown file the tables are appended to ('' for none)")
+    p.set_defaults(func=run_profile)
     return parser
 
 

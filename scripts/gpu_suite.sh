@@ -15,6 +15,11 @@
 #                                      # (measured on an H100 in the fifth session: 1 seed fused + phases ~4 min,
 #                                      # each unfused seed count ~3 min), so one call can't hold it; run its
 #                                      # three steps as trainer1, trainer2 and trainer3, one call each
+#   bash scripts/gpu_suite.sh profile  # where the train phase's GPU time goes (cheetah-vel paper, 1 seed, G steps,
+#                                      # default 200): `speed profile`, its tables to $OUT/profile.md, the
+#                                      # optimised HLO beside them
+#   bash scripts/gpu_suite.sh variants # VARIANTS="NAME=DIR ...": the train phase (1 seed, compile and speed) of
+#                                      # this tree with DIR's files copied over globex_jax/, one copy each in /tmp
 #   bash scripts/gpu_suite.sh precision  # point-robot, PRESET (paper), 5 seeds vmapped, EPP epochs (default 50),
 #                                      # matmul_precision highest and high side by side (learning, not timing)
 #
@@ -28,8 +33,8 @@
 # compilation cache (those processes' timings are thrown away: they share the GPU), and only then runs
 # the timed benchmark alone, reading every program from that cache.
 set -u
-PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|autotune|trainer|trainer1|trainer2|trainer3|precision}
-OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"
+PART=${1:?usage: gpu_suite.sh envs|curves|combo|prefill|timed|autotune|trainer|trainer1|trainer2|trainer3|profile|variants|precision}
+OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
 CACHE=${CACHE:-/tmp/globex-jax-cache}
 ENVS=${ENVS:-"cheetah-vel cheetah-dir cheetah-vel-sparse ant-dir humanoid-dir hopper-rand-params walker-rand-params"}
@@ -89,6 +94,19 @@ case $PART in
               --set matmul_precision=high ;;
   trainer3) speed_trainer "${L3:-300}" "5 and 20 seeds, train phase" --seeds 5,20 --no-fused --phases train \
               --repeats 1 --set grad_steps_per_epoch=200 ;;
+  profile)
+    timeout "${LP:-200}" python -u -m experiments.speed profile --env "${PENV:-cheetah-vel}" --preset "${PRESET:-paper}" --set grad_steps_per_epoch="${G:-200}" \
+      --repeats 2 --trace-dir /tmp/globex-profile --top "${TOP:-40}" --out "$OUT/profile.md" 2>&1 | grep -v -i warp \
+      | tee -a "$OUT/suite.log"
+    cp /tmp/globex-profile/train.hlo.txt "$OUT/" 2>/dev/null
+    since "profile of the train phase" ;;
+  variants)
+    for v in ${VARIANTS:?VARIANTS=\"NAME=DIR ...\"}; do
+      name=${v%%=*}; dir=$(cd "${v#*=}" && pwd); copy=/tmp/globex-variant-$name
+      rm -rf "$copy"; mkdir -p "$copy"; cp -r envs experiments globex_jax "$copy"/; cp -r "$dir"/. "$copy"/globex_jax/
+      (cd "$copy" && speed_trainer "${L5:-150}" "variant $name: train phase" --seeds 1 --no-fused --phases train \
+        --repeats 2 --set grad_steps_per_epoch="${G:-200}" ${VARGS:-})
+    done ;;
   precision)
     ppids=""
     for prec in highest high; do
@@ -105,5 +123,5 @@ case $PART in
       XLA_FLAGS="$flags" speed_trainer "${L4:-150}" "train phase, XLA_FLAGS='$flags'" --seeds 1 --no-fused \
         --phases train --repeats 2
     done ;;
-  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer, trainer1-3, precision" >&2; exit 2 ;;
+  *) echo "unknown part $PART; one of envs, curves, combo, prefill, timed, autotune, trainer, trainer1-3, profile, variants, precision" >&2; exit 2 ;;
 esac

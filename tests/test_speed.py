@@ -62,3 +62,47 @@ def test_versions_line_records_xla_flags(monkeypatch):
     assert "XLA_FLAGS" not in speed.versions()
     monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_autotune_level=0")
     assert speed.versions().endswith("XLA_FLAGS `--xla_gpu_autotune_level=0`")
+
+
+def _event(pid, name, hlo_op, ts, dur):
+    return dict(ph="X", pid=pid, tid=1, name=name, ts=ts, dur=dur, args=dict(hlo_op=hlo_op))
+
+
+def test_kernel_table_takes_device_kernels_and_merges_overlaps():
+    """Device kernels only (host events with an hlo_op are ignored when a device process exists);
+    per-run figures; busy time is the union of intervals, so two overlapping streams count once."""
+    trace = dict(traceEvents=[
+        dict(ph="M", pid=1, name="process_name", args=dict(name="/host:CPU")),
+        dict(ph="M", pid=7, name="process_name", args=dict(name="/device:GPU:0")),
+        _event(1, "host thunk", "fusion.1", 0.0, 1000.0),
+        _event(7, "sm90_gemm_kernel", "custom-call.3", 0.0, 10.0),
+        _event(7, "loop_add_fusion", "fusion.2", 5.0, 10.0),  # overlaps the gemm by 5 us
+        _event(7, "sm90_gemm_kernel", "custom-call.3", 100.0, 10.0),
+        _event(7, "loop_add_fusion", "fusion.2", 105.0, 10.0),
+    ])
+    rows, summary = speed.kernel_table(trace, runs=2)
+    assert sorted(r["hlo_op"] for r in rows) == ["custom-call.3", "fusion.2"]
+    assert all(r["count"] == 1 and r["us"] == 10.0 for r in rows)
+    assert summary["device"] and summary["kernels"] == 2
+    assert summary["busy_us"] == pytest.approx(15.0)  # (0..15) and (100..115), per run
+    assert summary["span_us"] == pytest.approx(57.5)  # 0..115 over 2 runs
+    assert speed.op_kind("sm90_gemm_kernel custom-call.3") == "matmul"
+    assert speed.op_kind("loop_add_fusion fusion.2") == "fusion/other"
+
+
+def test_hlo_op_names_reads_metadata():
+    text = '''
+  %fusion.2 = f32[8]{0} fusion(f32[8]{0} %p), kind=kLoop, calls=%fc, metadata={op_name="jit(f)/add" source_file="a.py"}
+  ROOT %dot.1 = f32[8,8]{1,0} dot(f32[8,8]{1,0} %a, f32[8,8]{1,0} %b), metadata={op_name="jit(f)/dot_general"}
+  %p = f32[8]{0} parameter(0)
+'''
+    assert speed.hlo_op_names(text) == {"fusion.2": "jit(f)/add", "dot.1": "jit(f)/dot_general"}
+
+
+def test_profile_of_the_train_phase_runs_on_cpu(tmp_path, capsys):
+    """End to end on the tiny point robot: a trace is written and its kernels are tabulated."""
+    assert speed.main(["profile", "--env", "point-robot", "--preset", "tiny", "--set", "grad_steps_per_epoch=4",
+                       "--repeats", "1", "--top", "3", "--trace-dir", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "kernels a step" in out and "| matmul |" in out
+    assert (tmp_path / "train.hlo.txt").stat().st_size > 0
