@@ -21,9 +21,11 @@ runs them), the compile time of the fused epoch with the persistent compilation
 cache off; the epoch's wall time, and its split into collect / train / eval from
 the trainer's own phases (`Trainer.collect`, `Trainer.train`,
 `Trainer.eval_metrics`) jitted and vmapped separately; training steps per
-second; the train phase's FLOP/s from XLA's `cost_analysis()` of the lowered
-phase (every dot as traced; the compiled program's count, which depends on
-the backend, is printed beside it), against two matmul ceilings measured in
+second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
+(`matmul_flops`: every dot_general after dead-code elimination, the same on
+every backend; XLA's cost analysis is printed beside it, but on a GPU it
+misses the library and Triton matmuls, and of a lowered module it can be
+empty), against two matmul ceilings measured in
 the same process at the same precision (an N^3 float32 matmul, and the
 step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]); env
 steps per second in collection;
@@ -312,6 +314,55 @@ def flop_count(fn, *args, compiled: bool = False) -> float:
     return _flops(lowered.compile() if compiled else lowered)
 
 
+def _dot_flops(eqn) -> float:
+    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
+    lhs, rhs = eqn.invars[0].aval.shape, eqn.invars[1].aval.shape
+    rhs_free = [d for i, d in enumerate(rhs) if i not in rc and i not in rb]
+    return 2.0 * float(np.prod(lhs)) * float(np.prod(rhs_free))
+
+
+def _jaxpr_matmul_flops(jaxpr) -> float:
+    """Matmul flops of a (closed) jaxpr: every dot_general, 2 x batch x M x K x N, into every
+    sub-jaxpr (jit, grad's transposes, custom_jvp/vjp), scan bodies times their length,
+    the largest branch of a cond. A while loop's trip count is unknown: raises."""
+    jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
+    total = 0.0
+    for eqn in jaxpr.eqns:
+        name = eqn.primitive.name
+        if name == "dot_general":
+            total += _dot_flops(eqn)
+            continue
+        if name == "while":
+            inner = _jaxpr_matmul_flops(eqn.params["body_jaxpr"]) + _jaxpr_matmul_flops(eqn.params["cond_jaxpr"])
+            if inner:
+                raise ValueError("matmul flop count: a while loop with matmuls has no static trip count")
+            continue
+        if name == "cond":
+            total += max(_jaxpr_matmul_flops(b) for b in eqn.params["branches"])
+            continue
+        subs = [v for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(getattr(v, "jaxpr", None), "eqns")]
+        inner = sum(_jaxpr_matmul_flops(v) for v in subs)
+        total += inner * (eqn.params["length"] if name == "scan" else 1)
+    return total
+
+
+def matmul_flops(fn, *args) -> float:
+    """Matmul flops of one call of fn(*args), counted on its jaxpr: the same on every backend.
+
+    XLA's cost analysis is not: on a GPU the compiled program's matmuls are library calls and
+    Triton fusions that it does not count in full, and a lowered module's analysis can be empty.
+    """
+    closed = jax.make_jaxpr(fn)(*args)
+    jaxpr = closed.jaxpr
+    try:  # drop what no output needs, as XLA will (jax's own dead-code pass; a private module)
+        from jax._src.interpreters import partial_eval as pe
+
+        jaxpr, _ = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
+    except (ImportError, AttributeError, TypeError):
+        pass
+    return _jaxpr_matmul_flops(jaxpr)
+
+
 def loop_body_counted_once(compiled: bool = False) -> bool:
     """Whether XLA's cost analysis (of the lowered HLO, or of the compiled program) counts a while
     loop's body once, not once per trip.
@@ -456,10 +507,12 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     flops = nan
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
-        flops = _flops(lowered["train"]) * (G if once[0] else 1)
-        flops_compiled = _flops(compiled["train"]) * (G if once[1] else 1)
-        _progress(f"train phase GFLOP per step and seed: {flops / G / n_seeds / 1e9:.2f} (lowered HLO), "
-                  f"{flops_compiled / G / n_seeds / 1e9:.2f} (compiled for {jax.devices()[0].platform})")
+        flops = matmul_flops(programs["train"][0], *programs["train"][1])
+        per = G * n_seeds * 1e9
+        xla = [_flops(lowered["train"]) * (G if once[0] else 1), _flops(compiled["train"]) * (G if once[1] else 1)]
+        xla = [f"{x / per:.2f}" if x > 0 else "n/a" for x in xla]
+        _progress(f"train phase GFLOP per step and seed: {flops / per:.2f} in matmuls (jaxpr); XLA's cost "
+                  f"analysis {xla[0]} (lowered), {xla[1]} (compiled for {jax.devices()[0].platform})")
     best = {name: float("inf") for name in phases}
     for i in range(repeats + 1):  # the first round warms up (first executions allocate)
         for name in phases:
@@ -560,12 +613,10 @@ def run_trainer(args) -> int:
         + "; ".join(shapes),
         "- epoch s: best of {r} fused epochs (collect + train + eval, one program); collect/train/eval s: best of "
         "{r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
-        "updates every vmapped seed); GFLOP/step: per seed, from the train phase's cost_analysis() on its "
-        "lowered HLO (as traced, before backend optimisation){once}; projected run: init + compile + epochs x "
-        "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(
-            r=args.repeats,
-            once=" (which counts the scan's body once, so times grad_steps_per_epoch)" if once[0] else "",
-        ),
+        "updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
+        "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
+        "beside the run); projected run: init + compile + epochs x "
+        "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(r=args.repeats),
     ]
     _report(f"trainer: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
     return 0

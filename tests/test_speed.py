@@ -43,6 +43,27 @@ def test_train_phase_flops_are_grad_steps_times_one_update():
     one = speed.flop_count(lambda s, h: tr.update(s, h, jax.random.PRNGKey(0)), state, hyper)
     assert one > 0
     assert phase == pytest.approx(G * one, rel=0.05)
+    # the table's count: matmuls on the jaxpr, scan bodies times their length
+    mm_phase = speed.matmul_flops(tr.train, state, hyper)
+    mm_one = speed.matmul_flops(lambda s, h: tr.update(s, h, jax.random.PRNGKey(0)), state, hyper)
+    assert mm_phase == pytest.approx(G * mm_one, rel=1e-6)
+    assert 0.8 * one < mm_one <= one  # XLA's count adds the elementwise flops to the same matmuls
+
+
+def test_matmul_flops_counts_dots_grads_scans_and_vmaps():
+    import jax
+
+    x, w = jnp.ones((64, 32)), jnp.ones((32, 16))
+    one = 2 * 64 * 32 * 16
+    assert speed.matmul_flops(lambda a: a @ w, x) == one
+    assert speed.matmul_flops(jax.vmap(lambda a: a @ w), jnp.ones((3, 64, 32))) == 3 * one
+    # forward and the weight gradient (x is a constant, so no input gradient)
+    assert speed.matmul_flops(jax.grad(lambda v: jnp.sum(jnp.tanh(x @ v))), w) == 2 * one
+    sq = jnp.ones((32, 32))
+    scan = lambda a: jax.lax.scan(lambda c, _: (c @ sq, None), a, None, length=5)[0]  # noqa: E731
+    assert speed.matmul_flops(scan, x) == 5 * 2 * 64 * 32 * 32
+    # a product nothing uses is not counted
+    assert speed.matmul_flops(lambda a: (a @ w, jnp.sum(a))[1], x) == 0
 
 
 @pytest.mark.parametrize("text", ["", "0", "1,x", "-1"])
