@@ -651,6 +651,30 @@ def hlo_op_names(hlo_text: str) -> dict[str, str]:
     return names
 
 
+def kernel_source(hlo_op: str, kernel: str, sources: dict[str, str]) -> str:
+    """The source op_name of a kernel: its HLO op's, or, where the op is a wrapper without one (a
+    GPU command buffer runs many kernels), the HLO instruction the kernel is named after
+    (`gemm_fusion_dot_187` is `gemm_fusion_dot.187`). Library kernels (cuBLAS) stay unnamed."""
+    if hlo_op in sources:
+        return sources[hlo_op]
+    head, _, tail = kernel.rpartition("_")
+    return sources.get(f"{head}.{tail}", "") if tail.isdigit() else sources.get(kernel, "")
+
+
+def source_module(op_name: str) -> str:
+    """The network an op belongs to, from its op_name: the first flax module scope (CamelCase, as
+    `jvp(Scalar)` or `transpose(jvp(GaussianEncoder))`), with 'backward' for transposes."""
+    if not op_name:
+        return "(unnamed: library kernel)"
+    for part in op_name.split("/"):
+        name = part
+        for wrap in ("transpose(", "jvp(", "vmap(", ")"):
+            name = name.replace(wrap, "")
+        if name[:1].isupper():
+            return name + (" backward" if "transpose(" in op_name else "")
+    return "(outside the networks)"
+
+
 def kernel_table(trace: dict, runs: int) -> tuple[list[dict], dict]:
     """Aggregate the kernels of a profiler trace (`*.trace.json.gz`, Chrome trace format).
 
@@ -760,8 +784,16 @@ def run_profile(args) -> int:
     table += [f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
               for k, (c, u) in sorted(kinds.items(), key=lambda kv: -kv[1][1])]
     top = [f"| hlo op | kernel | kind | calls / {per} | us / {per} | % of busy | source op |", "|---|---|---|---|---|---|---|"]
+    modules: dict[str, list[float]] = {}
+    for r in rows:
+        m = modules.setdefault(source_module(kernel_source(r["hlo_op"], r["kernel"], sources)), [0.0, 0.0])
+        m[0] += r["count"] / steps
+        m[1] += r["us"] / steps
+    table += ["", f"| network (from the op's source) | kernels / {per} | us / {per} | % of busy |", "|---|---|---|---|"]
+    table += [f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
+              for k, (c, u) in sorted(modules.items(), key=lambda kv: -kv[1][1])]
     for r in rows[: args.top]:
-        src = sources.get(r["hlo_op"], "")
+        src = kernel_source(r["hlo_op"], r["kernel"], sources)
         top.append(
             f"| {r['hlo_op']} | {r['kernel'][:60]} | {op_kind(r['kernel'] + ' ' + r['hlo_op'])} "
             f"| {r['count'] / steps:.2f} | {r['us'] / steps:.1f} | {100 * r['us'] / steps / max(busy, 1e-9):.1f} "

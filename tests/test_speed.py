@@ -127,3 +127,17 @@ def test_profile_of_the_train_phase_runs_on_cpu(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "kernels a step" in out and "| matmul |" in out
     assert (tmp_path / "train.hlo.txt").stat().st_size > 0
+
+
+def test_kernel_source_and_module():
+    sources = {"gemm_fusion_dot.187": "jit(f)/while/body/jvp(Scalar)/MLP_0/Dense_1/dot_general",
+               "fusion.9": "jit(f)/while/body/transpose(jvp(GaussianEncoder))/MLP_0/jit(relu)/max",
+               "add.3": "jit(f)/while/body/add"}
+    # inside a command buffer: the kernel is named after its HLO instruction
+    assert speed.kernel_source("command_buffer_2", "gemm_fusion_dot_187", sources).endswith("Dense_1/dot_general")
+    assert speed.kernel_source("fusion.9", "anything", sources) == sources["fusion.9"]
+    assert speed.kernel_source("command_buffer_2", "sm80_xmma_gemm_f32f32", sources) == ""
+    assert speed.source_module(sources["gemm_fusion_dot.187"]) == "Scalar"
+    assert speed.source_module(sources["fusion.9"]) == "GaussianEncoder backward"
+    assert speed.source_module(sources["add.3"]) == "(outside the networks)"
+    assert speed.source_module("") == "(unnamed: library kernel)"
