@@ -50,7 +50,31 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop-after", dest="stop_after", metavar="EPOCH", default=None,
                    help="checkpoint and stop after this epoch (for jobs with a time limit); --resume continues")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no results table")
+    p.add_argument("--compile-cache", dest="compile_cache", metavar="DIR", default=None,
+                   help="JAX's persistent compilation cache, so that a rerun or a resume of the same program "
+                        f"skips compiling; default $JAX_COMPILATION_CACHE_DIR, else {DEFAULT_CACHE}")
+    p.add_argument("--no-compile-cache", dest="no_compile_cache", action="store_true",
+                   help="compile everything afresh and cache nothing")
     return p
+
+
+DEFAULT_CACHE = "~/.cache/globex-jax/xla"
+
+
+def configure_compile_cache(args) -> str | None:
+    """Point JAX's persistent compilation cache at its directory, before anything compiles (JAX
+    decides at its first compile whether a cache is in use). Returns the directory, or None."""
+    import jax
+
+    if args.no_compile_cache:
+        if args.compile_cache is not None:
+            raise ConfigError("compile-cache: --compile-cache DIR and --no-compile-cache contradict; pass one")
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    path = os.path.expanduser(args.compile_cache or os.environ.get("JAX_COMPILATION_CACHE_DIR") or DEFAULT_CACHE)
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", path)
+    return path
 
 
 def parse_overrides(sets: list[str], epochs: str | None) -> dict:
@@ -201,6 +225,7 @@ def results_table(summary: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        configure_compile_cache(args)
         return train(args, argv if argv is not None else sys.argv[1:])
     except ConfigError as e:
         print(f"error: {e}", file=sys.stderr)

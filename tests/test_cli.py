@@ -53,6 +53,7 @@ BAD = [
     (["--seeds", "0,x"], "seeds"),
     (["--seeds", "-1"], "seeds"),
     (["--epochs", "0"], "epochs"),
+    (["--compile-cache", "somewhere", "--no-compile-cache"], "compile-cache"),
 ]
 
 
@@ -137,3 +138,20 @@ def test_resume_of_a_bad_run_directory_is_a_clear_error(case, expect, saved_run,
     code = main(["--resume", str(saved_run), "--quiet"])
     err = capsys.readouterr().err.strip()
     assert code == 2 and len(err.splitlines()) == 1 and expect in err
+
+
+def test_the_cli_fills_its_persistent_compilation_cache(tmp_path):
+    """A run stores its compiled programs in --compile-cache, so a rerun or a resume does not compile again.
+    A process of its own: JAX fixes the cache directory at its first compile, which in this process is long past."""
+    import subprocess
+    import sys
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    cache = tmp_path / "cache"
+    env = {k: v for k, v in os.environ.items() if k != "JAX_COMPILATION_CACHE_DIR"}
+    env["PYTHONPATH"] = root
+    cmd = [sys.executable, "-m", "experiments.train", "--preset", "tiny", "--epochs", "1", "--quiet",
+           "--out", str(tmp_path / "run"), "--compile-cache", str(cache)]
+    proc = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert cache.is_dir() and any(p.is_file() for p in cache.rglob("*"))
