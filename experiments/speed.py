@@ -453,6 +453,28 @@ def _progress(msg: str) -> None:
     print(f"  {msg}", file=sys.stderr, flush=True)
 
 
+def phase_programs(tr, placed, hyper) -> dict:
+    """The trainer's three phases, each vmapped over the seeds as the epoch runs them: name -> (fn, args)."""
+    return dict(
+        collect=(jax.vmap(tr.collect), (placed,)),
+        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, hyper)),
+        eval=(jax.vmap(tr.eval_metrics), (placed,)),
+    )
+
+
+def config_from(args):
+    """(env, validated config) from the --env, --algo, --preset and --set flags."""
+    from envs.registry import make_env
+    from experiments.train import parse_overrides
+    from globex_jax.config import make_config, validate
+
+    env = make_env(args.env)
+    cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
+                      episode_length=env.episode_length)
+    validate(cfg, env)
+    return env, cfg
+
+
 def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool], fused: bool,
                   phases=("collect", "train", "eval")) -> TrainerFigures:
     """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
@@ -492,11 +514,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         return c, time.perf_counter() - t
 
     nan = float("nan")
-    programs = dict(
-        collect=(jax.vmap(tr.collect), (placed,)),
-        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, exp.hyper)),
-        eval=(jax.vmap(tr.eval_metrics), (placed,)),
-    )
+    programs = phase_programs(tr, placed, exp.hyper)
     compiled, compile_times = {}, {}
     for name in phases:
         compiled[name], compile_times[name] = compile_phase(name, programs[name][0], *programs[name][1])
@@ -549,19 +567,13 @@ def parse_counts(text: str) -> list[int]:
 
 
 def run_trainer(args) -> int:
-    from envs.registry import make_env
-    from experiments.train import parse_overrides
-    from globex_jax.config import make_config, validate
     from globex_jax.trainer import sizes_for
 
     counts = parse_counts(args.seeds)
     phases = tuple(p for p in args.phases.split(",") if p)
     if not phases or any(p not in ("collect", "train", "eval") for p in phases):
         raise ValueError(f"--phases: a comma-separated subset of collect,train,eval; got {args.phases!r}")
-    env = make_env(args.env)
-    cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
-                      episode_length=env.episode_length)
-    validate(cfg, env)
+    env, cfg = config_from(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
     # compile times are the point: a persistent cache would make them cache reads
@@ -731,32 +743,25 @@ def _latest_trace(trace_dir: str) -> dict:
 
 def run_profile(args) -> int:
     """Compile one phase, time it, run it under the JAX profiler and print where the device time goes."""
-    from envs.registry import make_env
-    from experiments.train import parse_overrides
-    from globex_jax.config import make_config, validate
     from globex_jax.run import Experiment, _placed, make_specs
 
     if args.phase not in ("collect", "train", "eval"):
         raise ValueError(f"--phase: one of collect, train, eval; got {args.phase!r}")
     if args.runs < 1 or args.top < 1:
         raise ValueError("--runs and --top: positive integers")
-    env = make_env(args.env)
-    cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
-                      episode_length=env.episode_length)
-    validate(cfg, env)
+    counts = parse_counts(args.seeds)
+    if len(counts) != 1:
+        raise ValueError(f"--seeds: one seed count for a profile, e.g. 5; got {args.seeds!r}")
+    seeds = counts[0]
+    env, cfg = config_from(args)
     jax.config.update("jax_enable_compilation_cache", False)
-    seeds = int(args.seeds)
     exp = Experiment(cfg, make_specs(list(range(seeds)), {}), env)
     tr = exp.trainer
     t0 = time.perf_counter()
     states = jax.block_until_ready(exp.init_state())
     init_s = time.perf_counter() - t0
     placed = _placed(states)
-    fn, fargs = dict(
-        collect=(jax.vmap(tr.collect), (placed,)),
-        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, exp.hyper)),
-        eval=(jax.vmap(tr.eval_metrics), (placed,)),
-    )[args.phase]
+    fn, fargs = phase_programs(tr, placed, exp.hyper)[args.phase]
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*fargs)
     compiled = lowered.compile()
@@ -837,13 +842,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
     p.set_defaults(func=run_envs)
 
+    def run_flags(p, seeds_help):
+        p.add_argument("--env", default="cheetah-vel", help="environment name")
+        p.add_argument("--algo", default="globex", help="globex or pearl")
+        p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
+        p.add_argument("--seeds", default="1", help=seeds_help)
+        p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
+                       help="override a config field, e.g. matmul_precision=high; repeatable")
+
     p = sub.add_parser("trainer", help="compile time, epoch split, FLOP/s and memory of the compiled trainer")
-    p.add_argument("--env", default="cheetah-vel", help="environment name")
-    p.add_argument("--algo", default="globex", help="globex or pearl")
-    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
-    p.add_argument("--seeds", default="1", help="comma-separated seed counts, each one vmapped program, e.g. 1,5,20")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a config field, e.g. matmul_precision=high; repeatable")
+    run_flags(p, "comma-separated seed counts, each one vmapped program, e.g. 1,5,20")
     p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
     p.add_argument("--ceiling-size", type=int, default=None,
                    help="N of the N^3 matmul ceiling (default 8192; 1024 on a CPU)")
@@ -855,13 +863,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=run_trainer)
 
     p = sub.add_parser("profile", help="where one phase's device time goes: kernels from the JAX profiler")
-    p.add_argument("--env", default="cheetah-vel", help="environment name")
-    p.add_argument("--algo", default="globex", help="globex or pearl")
-    p.add_argument("--preset", default="paper", help="paper, cpu or tiny")
-    p.add_argument("--seeds", default="1", help="number of vmapped seeds")
+    run_flags(p, "number of vmapped seeds")
     p.add_argument("--phase", default="train", help="collect, train or eval")
-    p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a config field, e.g. grad_steps_per_epoch=50; repeatable")
     p.add_argument("--repeats", type=int, default=3, help="unprofiled timed runs, best kept")
     p.add_argument("--runs", type=int, default=1, help="runs under the profiler")
     p.add_argument("--top", type=int, default=30, help="kernels listed")

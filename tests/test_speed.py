@@ -67,8 +67,14 @@ def test_matmul_flops_counts_dots_grads_scans_and_vmaps():
 
 
 @pytest.mark.parametrize("text", ["", "0", "1,x", "-1"])
-def test_bad_seed_counts_exit_2(text, capsys):
-    assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", text, "--out", ""]) == 2
+@pytest.mark.parametrize("tool", ["trainer", "profile"])
+def test_bad_seed_counts_exit_2(tool, text, capsys):
+    assert speed.main([tool, "--env", "point-robot", "--preset", "tiny", "--seeds", text, "--out", ""]) == 2
+    assert "--seeds" in capsys.readouterr().err
+
+
+def test_profile_takes_one_seed_count(capsys):
+    assert speed.main(["profile", "--env", "point-robot", "--preset", "tiny", "--seeds", "1,5"]) == 2
     assert "--seeds" in capsys.readouterr().err
 
 
