@@ -769,34 +769,32 @@ def run_profile(args) -> int:
     call_args = (states, exp.hyper) if args.phase == "train" else (states,)
     wall_s = _best_s(compiled, *call_args, repeats=args.repeats)
     os.makedirs(args.trace_dir, exist_ok=True)
+    hlo_text = compiled.as_text()
     with open(os.path.join(args.trace_dir, f"{args.phase}.hlo.txt"), "w") as f:
-        f.write(compiled.as_text())
+        f.write(hlo_text)
     with jax.profiler.trace(args.trace_dir):
         for _ in range(args.runs):
             out = compiled(*call_args)
         jax.block_until_ready(out)
     rows, summary = kernel_table(_latest_trace(args.trace_dir), args.runs)
-    sources = hlo_op_names(compiled.as_text())
+    sources = hlo_op_names(hlo_text)
     steps = cfg.grad_steps_per_epoch if args.phase == "train" else 1
     per = "step" if args.phase == "train" else "run"
-    kinds: dict[str, list[float]] = {}
-    for r in rows:
-        k = kinds.setdefault(op_kind(r["kernel"] + " " + r["hlo_op"]), [0.0, 0.0])
-        k[0] += r["count"] / steps
-        k[1] += r["us"] / steps
     busy = summary["busy_us"] / steps
-    table = [f"| kind | kernels / {per} | us / {per} | % of busy |", "|---|---|---|---|"]
-    table += [f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
-              for k, (c, u) in sorted(kinds.items(), key=lambda kv: -kv[1][1])]
+
+    def summed_by(title, key):  # one table row per key of the kernels, longest first
+        sums: dict[str, list[float]] = {}
+        for r in rows:
+            acc = sums.setdefault(key(r), [0.0, 0.0])
+            acc[0] += r["count"] / steps
+            acc[1] += r["us"] / steps
+        return [f"| {title} | kernels / {per} | us / {per} | % of busy |", "|---|---|---|---|"] + [
+            f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
+            for k, (c, u) in sorted(sums.items(), key=lambda kv: -kv[1][1])]
+
+    table = summed_by("kind", lambda r: op_kind(r["kernel"] + " " + r["hlo_op"])) + [""] + summed_by(
+        "network (from the op's source)", lambda r: source_module(kernel_source(r["hlo_op"], r["kernel"], sources)))
     top = [f"| hlo op | kernel | kind | calls / {per} | us / {per} | % of busy | source op |", "|---|---|---|---|---|---|---|"]
-    modules: dict[str, list[float]] = {}
-    for r in rows:
-        m = modules.setdefault(source_module(kernel_source(r["hlo_op"], r["kernel"], sources)), [0.0, 0.0])
-        m[0] += r["count"] / steps
-        m[1] += r["us"] / steps
-    table += ["", f"| network (from the op's source) | kernels / {per} | us / {per} | % of busy |", "|---|---|---|---|"]
-    table += [f"| {k} | {c:.1f} | {u:.1f} | {100 * u / max(busy, 1e-9):.1f} |"
-              for k, (c, u) in sorted(modules.items(), key=lambda kv: -kv[1][1])]
     for r in rows[: args.top]:
         src = kernel_source(r["hlo_op"], r["kernel"], sources)
         top.append(
