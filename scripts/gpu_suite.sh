@@ -20,6 +20,7 @@
 #                                      # optimised HLO beside them
 #   bash scripts/gpu_suite.sh variants # VARIANTS="NAME=DIR ...": the train phase (1 seed, compile and speed) of
 #                                      # this tree with DIR's files copied over globex_jax/, one copy each in /tmp
+#                                      # (each about 110-130 s on an H100: init 37-43 s, train compile 55-61 s)
 #   bash scripts/gpu_suite.sh precision  # point-robot, PRESET (paper), 5 seeds vmapped, EPP epochs (default 50),
 #                                      # matmul_precision highest and high side by side (learning, not timing)
 #
@@ -104,7 +105,7 @@ case $PART in
     for v in ${VARIANTS:?VARIANTS=\"NAME=DIR ...\"}; do
       name=${v%%=*}; dir=$(cd "${v#*=}" && pwd); copy=/tmp/globex-variant-$name
       rm -rf "$copy"; mkdir -p "$copy"; cp -r envs experiments globex_jax "$copy"/; cp -r "$dir"/. "$copy"/globex_jax/
-      (cd "$copy" && speed_trainer "${L5:-150}" "variant $name: train phase" --seeds 1 --no-fused --phases train \
+      (cd "$copy" && speed_trainer "${L5:-200}" "variant $name: train phase" --seeds 1 --no-fused --phases train \
         --repeats 2 --set grad_steps_per_epoch="${G:-200}" ${VARGS:-})
     done ;;
   precision)
