@@ -315,7 +315,7 @@ def flop_count(fn, *args, compiled: bool = False) -> float:
 
 
 def _dot_flops(eqn) -> float:
-    (lc, rc), (lb, rb) = eqn.params["dimension_numbers"]
+    (_, rc), (_, rb) = eqn.params["dimension_numbers"]
     lhs, rhs = eqn.invars[0].aval.shape, eqn.invars[1].aval.shape
     rhs_free = [d for i, d in enumerate(rhs) if i not in rc and i not in rb]
     return 2.0 * float(np.prod(lhs)) * float(np.prod(rhs_free))
@@ -519,9 +519,9 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     for name in phases:
         compiled[name], compile_times[name] = compile_phase(name, programs[name][0], *programs[name][1])
         _progress(f"{name} compiled in {compile_times[name]:.1f} s")
-    # The table's count is the lowered HLO's: every dot as traced, the same on every backend. The
-    # compiled program's count depends on the backend (on a GPU its matmuls are library calls) and
-    # is printed beside it.
+    # The table's count is the jaxpr's matmuls (matmul_flops), the same on every backend. XLA's counts
+    # are printed beside it: of the lowered module (empty on a GPU with jax 0.11) and of the compiled
+    # program (on a GPU it misses the library and Triton matmuls).
     flops = nan
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch

@@ -76,11 +76,14 @@ prefill() {  # the training curves, with the env programs compiling alongside in
   since "training done"
 }
 
+speed_tool() {  # LIMIT LABEL TOOL ARGS...: one `experiments.speed TOOL` run, its output logged to $OUT/suite.log
+  local limit=$1 label=$2; shift 2
+  timeout "$limit" python -u -m experiments.speed "$@" 2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
+  since "$label"
+}
 speed_trainer() {  # LIMIT LABEL ARGS...: one `speed trainer` run on cheetah-vel, its table appended to $OUT
   local limit=$1 label=$2; shift 2
-  timeout "$limit" python -u -m experiments.speed trainer --env cheetah-vel "$@" --out "$OUT/bench-trainer.md" \
-    2>&1 | grep -v -i warp | tee -a "$OUT/suite.log"
-  since "$label"
+  speed_tool "$limit" "$label" trainer --env cheetah-vel "$@" --out "$OUT/bench-trainer.md"
 }
 
 case $PART in
@@ -96,11 +99,10 @@ case $PART in
   trainer3) speed_trainer "${L3:-300}" "5 and 20 seeds, train phase" --seeds 5,20 --no-fused --phases train \
               --repeats 1 --set grad_steps_per_epoch=200 ;;
   profile)
-    timeout "${LP:-200}" python -u -m experiments.speed profile --env "${PENV:-cheetah-vel}" --preset "${PRESET:-paper}" --set grad_steps_per_epoch="${G:-200}" \
-      --repeats 2 --trace-dir /tmp/globex-profile --top "${TOP:-40}" --out "$OUT/profile.md" 2>&1 | grep -v -i warp \
-      | tee -a "$OUT/suite.log"
-    cp /tmp/globex-profile/train.hlo.txt "$OUT/" 2>/dev/null
-    since "profile of the train phase" ;;
+    speed_tool "${LP:-200}" "profile of the train phase" profile --env "${PENV:-cheetah-vel}" \
+      --preset "${PRESET:-paper}" --set grad_steps_per_epoch="${G:-200}" --repeats 2 \
+      --trace-dir /tmp/globex-profile --top "${TOP:-40}" --out "$OUT/profile.md"
+    cp /tmp/globex-profile/train.hlo.txt "$OUT/" 2>/dev/null ;;
   variants)
     for v in ${VARIANTS:?VARIANTS=\"NAME=DIR ...\"}; do
       name=${v%%=*}; dir=$(cd "${v#*=}" && pwd); copy=/tmp/globex-variant-$name
