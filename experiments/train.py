@@ -361,6 +361,8 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         why = signal.Signals(stop.signum).name if stop.signum is not None else "--stop-after"
         print(f"stopped after epoch {done} of {cfg.epochs} ({why}), checkpoint saved; {resume_hint}",
               file=sys.stderr)
+        print(f"this process: init {init_s:.1f} s, compile {compile_s:.1f} s, {len(epoch_times)} epochs in "
+              f"{time.perf_counter() - t_loop:.1f} s", file=sys.stderr)
         return 128 + stop.signum if stop.signum is not None else 0
 
     summary = write_summary(exp, out, preset, states, rows_all, dict(

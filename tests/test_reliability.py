@@ -8,6 +8,7 @@ JAX_COMPILATION_CACHE_DIR in the environment).
 import json
 import math
 import os
+import re
 import shutil
 import signal
 import subprocess
@@ -122,9 +123,10 @@ def test_straight_run_checkpoints_and_prunes(straight):
 def test_stop_then_resume_equals_the_uninterrupted_run(straight, tmp_path, capsys):
     out = tmp_path / "run"
     assert main([*RUN, "--out", str(out), "--stop-after", "3"]) == 0
-    err = capsys.readouterr().err.strip()
-    assert err == (f"stopped after epoch 3 of {EPOCHS} (--stop-after), checkpoint saved; "
-                   f"resume with: python -m experiments.train --resume {out}")
+    stopped_line, timing_line = capsys.readouterr().err.strip().splitlines()
+    assert stopped_line == (f"stopped after epoch 3 of {EPOCHS} (--stop-after), checkpoint saved; "
+                            f"resume with: python -m experiments.train --resume {out}")
+    assert re.fullmatch(r"this process: init \d+\.\d s, compile \d+\.\d s, 3 epochs in \d+\.\d s", timing_line)
     assert complete(out) == [2, 3]
     code, err = resume(out, capsys)
     assert code == 0
@@ -149,8 +151,11 @@ def test_sigterm_finishes_the_epoch_saves_and_resumes_exactly(straight, tmp_path
     assert proc.returncode == 128 + signal.SIGTERM, err
     stopped = complete(out)[-1]
     assert 1 <= stopped < EPOCHS, "the run ended before the signal arrived"
-    assert err.strip().splitlines()[-1] == (f"stopped after epoch {stopped} of {EPOCHS} (SIGTERM), checkpoint "
-                                            f"saved; resume with: python -m experiments.train --resume {out}")
+    stopped_line, timing_line = err.strip().splitlines()[-2:]
+    assert stopped_line == (f"stopped after epoch {stopped} of {EPOCHS} (SIGTERM), checkpoint "
+                            f"saved; resume with: python -m experiments.train --resume {out}")
+    assert re.fullmatch(rf"this process: init \d+\.\d s, compile \d+\.\d s, {stopped} epochs in \d+\.\d s",
+                        timing_line)
     assert max(r["epoch"] for r in rows(out)) == stopped
     code, err = resume(out, capsys)
     assert code == 0 and f"from epoch {stopped} of {EPOCHS}" in err
