@@ -6,14 +6,14 @@
 #   STOP=145 bash scripts/gpu_wholerun.sh   # next call on the same warm machine: --resume to epoch 145
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
-# GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_PRESET and CPU_EPOCHS change
+# GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
 # the defaults, for a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
 # machine), so a resume reloads the compiled epoch instead of compiling it again. Each call logs the process's own
 # wall time, so the whole run's time is the sum of the calls (summary.json's wall_s also sums them, less the
 # gaps between calls).
 #
-# CPU side: CPU_JOBS (default 5) point-robot runs, JAX on the CPU, 2 cores each (taskset, cores 6-15), started
+# CPU side: CPU_JOBS (default 4) point-robot runs, JAX on the CPU, 2-4 cores each (taskset, cores 6-15), started
 # CPU_DELAY seconds in (default 170 on a fresh run, after the GPU epoch has compiled, else 40) so that they never
 # share cores with the GPU process (cores 0-5). They get SIGTERM when the GPU part ends, which checkpoints them,
 # and the next call resumes them. Their curves are learning figures, not timings.
@@ -41,22 +41,24 @@ echo "gpu: ${gpu_cmd[*]}" | tee -a "$OUT/wholerun.log"
   echo "gpu process: rc $rc, wall $(( $(date +%s) - s )) s" ) > "$OUT/cv-whole.log" 2>&1 &
 gpid=$!
 
-# point-robot jobs: name and flags (the base is the cpu preset with the paper's meta_batch 16 and a batch of 32)
-B="--env point-robot --preset ${CPU_PRESET:-cpu} --seeds 0,1,2 --epochs ${CPU_EPOCHS:-400} --set meta_batch=16 --set batch_size=32 --set eval_every=5"
+# point-robot jobs: name|cores|flags (the base is the cpu preset with the paper's meta_batch 16 and a batch of 32)
+B="--env point-robot --preset ${CPU_PRESET:-cpu} --epochs ${CPU_EPOCHS:-400} --set meta_batch=16 --set batch_size=32 --set eval_every=5"
+WIDE="--set encoder_hidden=200,200,200 --set decoder_hidden=200,200 --set rl_hidden=300,300,300"
 JOBS=(
-  "B|--algo globex $B"
-  "Bwide|--algo globex $B --set encoder_hidden=200,200,200 --set decoder_hidden=200,200 --set rl_hidden=300,300,300"
-  "Bbeta1|--algo globex $B --set beta_g=1"
-  "Blat10|--algo globex $B --set latent_dim=10"
-  "Bpearl|--algo pearl $B"
+  "B|2|--algo globex --seeds 0,1,2 $B"
+  "Bwide|4|--algo globex --seeds 0 $B $WIDE"
+  "Bbeta1|2|--algo globex --seeds 0,1,2 $B --set beta_g=1"
+  "Bpearl|2|--algo pearl --seeds 0,1,2 $B"
 )
 cpids=()
-if [ "${CPU_JOBS:-5}" -gt 0 ]; then
+if [ "${CPU_JOBS:-4}" -gt 0 ]; then
   sleep "$delay"
-  for i in $(seq 0 $(( ${CPU_JOBS:-5} - 1 ))); do
-    name=${JOBS[$i]%%|*}; flags=${JOBS[$i]#*|}; dir=$RUNS/pr-$name; c0=$(( CPU_CORE0 + 2 * i ))
+  c0=$CPU_CORE0
+  for i in $(seq 0 $(( ${CPU_JOBS:-4} - 1 ))); do
+    IFS='|' read -r name ncores flags <<< "${JOBS[$i]}"; dir=$RUNS/pr-$name
+    cores=$c0-$(( c0 + ncores - 1 )); [ -n "${CPU_CORES_ALL:-}" ] && cores=$CPU_CORES_ALL; c0=$(( c0 + ncores ))
     if [ -d "$dir/checkpoints" ]; then args=(--resume "$dir"); else args=($flags --out "$dir" --overwrite); fi
-    JAX_PLATFORMS=cpu taskset -c "$c0,$(( c0 + 1 ))" python -u -m experiments.train "${args[@]}" \
+    JAX_PLATFORMS=cpu taskset -c "$cores" python -u -m experiments.train "${args[@]}" \
       --compile-cache "$RUNS/xla-cpu" --quiet >> "$OUT/pr-$name.log" 2>&1 &
     cpids+=($!)
   done
