@@ -231,6 +231,10 @@ CPU_SIZES: dict[str, Any] = dict(
     grad_steps_per_epoch=500,
 )
 CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100, "point-robot-oracle": 100}
+# On the point robots the `cpu` preset keeps the paper's meta_batch of 16 tasks and halves the rows per task
+# instead: over three seeds and 100 epochs this beat meta_batch 4 x batch 64 on every seed (last-10 mean -13.9
+# against -17.3; BENCHMARKS.md, sixth round), for about 1.5x the epoch time.
+CPU_POINT_SIZES: dict[str, Any] = dict(meta_batch=16, batch_size=32)
 
 TINY_SIZES: dict[str, Any] = dict(
     encoder_hidden=(16, 16),
@@ -273,6 +277,8 @@ def make_config(
     if preset == "cpu":
         kw.update(CPU_SIZES)
         kw["epochs"] = CPU_EPOCHS.get(env, 5)
+        if env in CPU_EPOCHS:
+            kw.update(CPU_POINT_SIZES)
         if env not in CPU_EPOCHS:  # MuJoCo on a CPU: keep one epoch's collection small
             kw.update(initial_steps=400, prior_steps=200, posterior_steps=200, grad_steps_per_epoch=100)
     elif preset == "tiny":

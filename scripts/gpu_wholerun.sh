@@ -13,7 +13,7 @@
 # wall time, so the whole run's time is the sum of the calls (summary.json's wall_s also sums them, less the
 # gaps between calls).
 #
-# CPU side: CPU_JOBS (default 4) point-robot runs, JAX on the CPU, 2-4 cores each (taskset, cores 6-15), started
+# CPU side: CPU_JOBS (default 5) point-robot runs, JAX on the CPU, 2 cores each (taskset, cores 6-15), started
 # CPU_DELAY seconds in (default 170 on a fresh run, after the GPU epoch has compiled, else 40) so that they never
 # share cores with the GPU process (cores 0-5). They get SIGTERM when the GPU part ends, which checkpoints them,
 # and the next call resumes them. Their curves are learning figures, not timings.
@@ -43,18 +43,18 @@ gpid=$!
 
 # point-robot jobs: name|cores|flags (the base is the cpu preset with the paper's meta_batch 16 and a batch of 32)
 B="--env point-robot --preset ${CPU_PRESET:-cpu} --epochs ${CPU_EPOCHS:-400} --set meta_batch=16 --set batch_size=32 --set eval_every=5"
-WIDE="--set encoder_hidden=200,200,200 --set decoder_hidden=200,200 --set rl_hidden=300,300,300"
 JOBS=(
   "B|2|--algo globex --seeds 0,1,2 $B"
-  "Bwide|4|--algo globex --seeds 0 $B $WIDE"
-  "Bbeta1|2|--algo globex --seeds 0,1,2 $B --set beta_g=1"
+  "Bbeta3|2|--algo globex --seeds 0,1,2 $B --set beta_g=3"
+  "Bbeta10|2|--algo globex --seeds 0,1,2 $B --set beta_g=10"
+  "Bbeta30|2|--algo globex --seeds 0,1,2 $B --set beta_g=30"
   "Bpearl|2|--algo pearl --seeds 0,1,2 $B"
 )
 cpids=()
-if [ "${CPU_JOBS:-4}" -gt 0 ]; then
+if [ "${CPU_JOBS:-5}" -gt 0 ]; then
   sleep "$delay"
   c0=$CPU_CORE0
-  for i in $(seq 0 $(( ${CPU_JOBS:-4} - 1 ))); do
+  for i in $(seq 0 $(( ${CPU_JOBS:-5} - 1 ))); do
     IFS='|' read -r name ncores flags <<< "${JOBS[$i]}"; dir=$RUNS/pr-$name
     cores=$c0-$(( c0 + ncores - 1 )); [ -n "${CPU_CORES_ALL:-}" ] && cores=$CPU_CORES_ALL; c0=$(( c0 + ncores ))
     if [ -d "$dir/checkpoints" ]; then args=(--resume "$dir"); else args=($flags --out "$dir" --overwrite); fi
@@ -70,6 +70,14 @@ for p in "${cpids[@]}"; do wait "$p"; done; since "cpu jobs checkpointed"
 cp "$RUN"/metrics.jsonl "$RUN"/config.json "$OUT"/ 2>/dev/null
 cp "$RUN"/summary.json "$RUN"/*.png "$OUT"/ 2>/dev/null
 for d in "$RUNS"/pr-*; do [ -f "$d/metrics.jsonl" ] && cp "$d/metrics.jsonl" "$OUT/$(basename "$d").jsonl"; done
+# where each point-robot run stands: experiments.probe on its latest checkpoint, side by side on the CPU
+ppids=()
+for d in "$RUNS"/pr-*; do
+  [ -d "$d/checkpoints" ] || continue
+  JAX_PLATFORMS=cpu timeout 120 python -m experiments.probe "$d" --repeats 3 > "$OUT/probe-$(basename "$d").md" 2>&1 &
+  ppids+=($!)
+done
+for p in "${ppids[@]}"; do wait "$p"; done; since "probes done"
 python - "$RUN/metrics.jsonl" <<'EOF' | tee -a "$OUT/wholerun.log"
 import json, sys
 rows = [json.loads(l) for l in open(sys.argv[1])]
