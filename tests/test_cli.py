@@ -6,6 +6,7 @@ import shutil
 
 import pytest
 
+from experiments.probe import main as probe_main
 from experiments.train import main
 from tests.conftest import tiny_config
 
@@ -28,9 +29,40 @@ def test_tiny_run_writes_outputs(tmp_path, capsys):
     assert cfg["config"]["algo"] == "pearl" and cfg["config"]["grad_steps_per_epoch"] == 3
     summary = json.load(open(out / "summary.json"))
     assert summary["runs"][0]["final_adapt_return"] == rows[-1]["adapt_return"]
+    # The probe reads the same run back from its checkpoint: one table row per run, returns in the
+    # point robot's range (each step scores between -6 and 0 inside the clipped [-5, 5] box).
+    capsys.readouterr()
+    assert probe_main([str(out), "--repeats", "1"]) == 0
+    table = capsys.readouterr().out.strip().splitlines()
+    assert table[0].startswith(f"{out}: epoch 2, ") and table[1].startswith("| run | protocol | rays |")
+    cells = [c.strip() for c in table[3].strip("|").split("|")]
+    assert cells[0] == "seed 0" and len(table) == 4
+    returns = [float(c) for c in cells[1:5]]
+    assert all(-6 * 20 <= r <= 0 for r in returns), returns
+    assert 0 <= float(cells[5]) <= 2 * 2.0  # two end points, each at most 20 x 0.1 from the origin
     # An existing run directory is not overwritten by accident.
     assert main(["--preset", "tiny", "--out", str(out), "--quiet"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_probe_scripted_episode_goes_to_the_circle_and_stops():
+    import jax
+    import jax.numpy as jnp
+
+    from envs.base import take_task
+    from envs.point_robot import PointRobot
+    from experiments.probe import scripted_episode
+
+    env = PointRobot()
+    task = take_task(env.sample_tasks(jax.random.PRNGKey(0), 1), 0)
+    angle = jnp.arctan2(task.goal[1], task.goal[0])
+    ctx = scripted_episode(env, task, angle, use_next_obs=True)  # (s, a, r, s') rows
+    assert ctx.shape == (20, 7)
+    s, a, r, s_next = ctx[:, :2], ctx[:, 2:4], ctx[:, 4], ctx[:, 5:]
+    assert jnp.allclose(jnp.linalg.norm(s_next, axis=-1)[9:], 1.0, atol=1e-5)  # on the circle from step 10
+    assert jnp.allclose(s[1:], s_next[:-1]) and jnp.allclose(a[10:], 0.0)
+    assert jnp.allclose(s_next[:10], s[:10] + 0.1 * a[:10], atol=1e-6)
+    assert jnp.allclose(r, -(1.0 - jnp.minimum(0.1 * jnp.arange(1, 21), 1.0)), atol=1e-5)  # aimed at the goal
 
 
 BAD = [
