@@ -1,12 +1,12 @@
 #!/usr/bin/env bash
-# One whole 200-epoch cheetah-vel run (paper preset, 1 seed, default `highest`) spread over several device calls,
+# One whole 200-epoch cheetah-vel run (paper preset, 1 seed, default `highest` unless GPU_SET says otherwise) spread over several device calls,
 # plus point-robot learning runs on the device's spare CPU cores while the GPU works.
 #
 #   STOP=60 bash scripts/gpu_wholerun.sh    # first call: fresh run, checkpoint and stop after epoch 60
 #   STOP=145 bash scripts/gpu_wholerun.sh   # next call on the same warm machine: --resume to epoch 145
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
-# GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
+# GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
 # the defaults, for a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
 # machine), so a resume reloads the compiled epoch instead of compiling it again. Each call logs the process's own
@@ -33,7 +33,7 @@ if [ -d "$RUN/checkpoints" ]; then
   delay=${CPU_DELAY:-40}
 else
   gpu_cmd=(python -u -m experiments.train --env "$GPU_ENV" --algo globex --preset "$GPU_PRESET" --seeds 0 --out "$RUN"
-           --overwrite "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
+           --overwrite ${GPU_SET:-} "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
   delay=${CPU_DELAY:-170}
 fi
 echo "gpu: ${gpu_cmd[*]}" | tee -a "$OUT/wholerun.log"
