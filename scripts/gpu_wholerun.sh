@@ -6,7 +6,7 @@
 #   STOP=145 bash scripts/gpu_wholerun.sh   # next call on the same warm machine: --resume to epoch 145
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
-# GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
+# RUN_NAME (cv-whole) names the GPU run's directory and GPU_SEEDS (0) its seeds; GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
 # the defaults, for a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
 # machine), so a resume reloads the compiled epoch instead of compiling it again. Each call logs the process's own
@@ -20,7 +20,7 @@
 set -u
 OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
-RUN=$RUNS/cv-whole; CACHE=$RUNS/xla-cache; LIMIT=${LIMIT:-540}
+RUN=$RUNS/${RUN_NAME:-cv-whole}; CACHE=$RUNS/xla-cache; LIMIT=${LIMIT:-540}
 GPU_CORES=${GPU_CORES:-0-5}; CPU_CORE0=${CPU_CORE0:-6}; GPU_ENV=${GPU_ENV:-cheetah-vel}; GPU_PRESET=${GPU_PRESET:-paper}
 t0=$(date +%s)
 since() { echo "[$1 at $(( $(date +%s) - t0 )) s]" | tee -a "$OUT/wholerun.log"; }
@@ -32,7 +32,7 @@ if [ -d "$RUN/checkpoints" ]; then
   gpu_cmd=(python -u -m experiments.train --resume "$RUN" "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
   delay=${CPU_DELAY:-40}
 else
-  gpu_cmd=(python -u -m experiments.train --env "$GPU_ENV" --algo globex --preset "$GPU_PRESET" --seeds 0 --out "$RUN"
+  gpu_cmd=(python -u -m experiments.train --env "$GPU_ENV" --algo globex --preset "$GPU_PRESET" --seeds "${GPU_SEEDS:-0}" --out "$RUN"
            --overwrite ${GPU_SET:-} "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
   delay=${CPU_DELAY:-170}
 fi
