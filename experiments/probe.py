@@ -72,16 +72,14 @@ def probe(run_dir: str, repeats: int) -> int:
         return product_of_gaussians(*tr.nets.enc_g.apply(params["enc_g"], ctx))
 
     def one_task(params, task, key):
-        k_ev, k_a1, k_a2, k_r, k_g, k_n = jax.random.split(key, 6)
-        angles = jax.random.uniform(k_a1, (2,), maxval=2 * jnp.pi)
+        _, k_a, _, k_r, k_g, k_n = jax.random.split(key, 6)
+        angles = jax.random.uniform(k_a, (2,), maxval=2 * jnp.pi)
         rays = jnp.concatenate([scripted_episode(env, task, a, tr.use_next_obs) for a in angles])
         goal_angle = jnp.arctan2(task.goal[1], task.goal[0])
         goal_rays = jnp.concatenate([scripted_episode(env, task, goal_angle, tr.use_next_obs)] * 2)
         out = {}
         for name, ctx, k in (("rays", rays, k_r), ("goal rays", goal_rays, k_g)):
-            mu, var = posterior(params, ctx)
-            out[name] = episode(params, task, k, mu, var).episode_return
-            out[f"mu/{name}"] = mu
+            out[name] = episode(params, task, k, *posterior(params, ctx)).episode_return
         out["no context"] = episode(params, task, k_n, jnp.zeros(L), jnp.ones(L)).episode_return
         return out
 
@@ -92,7 +90,7 @@ def probe(run_dir: str, repeats: int) -> int:
         ev = tr.evaluate(state.params, tasks, key)
         extra = jax.vmap(lambda i, k: one_task(state.params, take_task(tasks, i), k))(jnp.arange(n), keys)
         ends = ev["explore_position"][:, :, -1, :]  # [task, E, 2]
-        return dict(protocol=ev["adapt_return"], **extra, **{"mu/protocol": ev["adapt_zg_mu"]},
+        return dict(protocol=ev["adapt_return"], **extra, posterior_mu=ev["adapt_zg_mu"],
                     end_gap=jnp.linalg.norm(ends[:, 0] - ends[:, 1], axis=-1),
                     end_radius=jnp.linalg.norm(ends, axis=-1).mean(-1))
 
@@ -108,7 +106,7 @@ def probe(run_dir: str, repeats: int) -> int:
     print("| run | " + " | ".join(cols) + " | exploration end gap | end radius | posterior mean offset / spread |")
     print("|---|" + "---|" * (len(cols) + 3))
     for i, spec in enumerate(specs):
-        mu = cat["mu/protocol"][:, i]  # [repeat, task, L]
+        mu = cat["posterior_mu"][:, i]  # [repeat, task, L]
         offset = np.linalg.norm(mu.mean(axis=1), axis=-1).mean()
         spread = mu.std(axis=1).mean()
         vals = " | ".join(f"{cat[c][:, i].mean():.2f}" for c in cols)

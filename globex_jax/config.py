@@ -279,7 +279,7 @@ def make_config(
         kw["epochs"] = CPU_EPOCHS.get(env, 5)
         if env in CPU_EPOCHS:
             kw.update(CPU_POINT_SIZES)
-        if env not in CPU_EPOCHS:  # MuJoCo on a CPU: keep one epoch's collection small
+        else:  # MuJoCo on a CPU: keep one epoch's collection small
             kw.update(initial_steps=400, prior_steps=200, posterior_steps=200, grad_steps_per_epoch=100)
     elif preset == "tiny":
         kw.update(TINY_SIZES)

@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
-# One whole 200-epoch cheetah-vel run (paper preset, 1 seed, default `highest` unless GPU_SET says otherwise) spread over several device calls,
-# plus point-robot learning runs on the device's spare CPU cores while the GPU works.
+# One whole 200-epoch cheetah-vel run (paper preset, 1 seed, `highest` unless GPU_SET says otherwise) spread over
+# several device calls, plus point-robot learning runs on the device's spare CPU cores while the GPU works.
 #
 #   STOP=60 bash scripts/gpu_wholerun.sh    # first call: fresh run, checkpoint and stop after epoch 60
 #   STOP=145 bash scripts/gpu_wholerun.sh   # next call on the same warm machine: --resume to epoch 145
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
-# RUN_NAME (cv-whole) names the GPU run's directory and GPU_SEEDS (0) its seeds; GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5), CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change
-# the defaults, for a check of the script on a small machine.
+# RUN_NAME (cv-whole) names the GPU run's directory and GPU_SEEDS (0) its seeds; GPU_SET adds flags to a fresh
+# GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5),
+# CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change the defaults, for
+# a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
 # machine), so a resume reloads the compiled epoch instead of compiling it again. Each call logs the process's own
 # wall time, so the whole run's time is the sum of the calls (summary.json's wall_s also sums them, less the
