@@ -576,8 +576,6 @@ def run_trainer(args) -> int:
     env, cfg = config_from(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
-    # compile times are the point: a persistent cache would make them cache reads
-    jax.config.update("jax_enable_compilation_cache", False)
     prec = cfg.matmul_precision
     widest = max(cfg.rl_hidden)
     rows_step = cfg.meta_batch * cfg.batch_size
@@ -754,7 +752,6 @@ def run_profile(args) -> int:
         raise ValueError(f"--seeds: one seed count for a profile, e.g. 5; got {args.seeds!r}")
     seeds = counts[0]
     env, cfg = config_from(args)
-    jax.config.update("jax_enable_compilation_cache", False)
     exp = Experiment(cfg, make_specs(list(range(seeds)), {}), env)
     tr = exp.trainer
     t0 = time.perf_counter()
@@ -876,6 +873,10 @@ def main(argv=None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     args = build_parser().parse_args(argv)
     args.argv = argv
+    if args.func in (run_trainer, run_profile):
+        # Their compile times are the point, so no persistent cache. JAX reads this flag when the process first
+        # compiles anything (building an env does), so it is set here, before any work, not in the tool.
+        jax.config.update("jax_enable_compilation_cache", False)
     try:
         return args.func(args)
     except ValueError as e:

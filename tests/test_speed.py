@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
 import jax.numpy as jnp
 import pytest
 
@@ -147,3 +152,18 @@ def test_kernel_source_and_module():
     assert speed.source_module(sources["fusion.9"]) == "GaussianEncoder backward"
     assert speed.source_module(sources["add.3"]) == "(outside the networks)"
     assert speed.source_module("") == "(unnamed: library kernel)"
+
+
+def test_trainer_tool_writes_no_persistent_cache(tmp_path):
+    """`speed trainer` times cold compiles even where JAX_COMPILATION_CACHE_DIR is set: nothing is cached."""
+    cache = tmp_path / "cache"
+    env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(cache), JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS="0",
+               JAX_PLATFORMS="cpu")
+    # cheetah-vel: building an MJX env runs (and so compiles) small JAX ops before the tool's own work starts
+    cmd = [sys.executable, "-m", "experiments.speed", "trainer", "--env", "cheetah-vel", "--preset", "tiny",
+           "--seeds", "1", "--no-fused", "--phases", "collect", "--repeats", "1", "--ceiling-size", "64", "--out", ""]
+    done = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    assert "| 1 |" in done.stdout  # the table row was printed
+    assert not cache.exists() or not any(cache.iterdir()), sorted(p.name for p in cache.iterdir())
