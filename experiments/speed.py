@@ -18,9 +18,10 @@ BENCHMARKS.md with the machine, library versions, command and git commit.
 `python -m experiments.speed trainer`: for an env and preset, and for each count
 in `--seeds` (that many seeds vmapped in one program, as `experiments.train`
 runs them), the compile time of the fused epoch with the persistent compilation
-cache off; the epoch's wall time, and its split into collect / train / eval from
-the trainer's own phases (`Trainer.collect`, `Trainer.train`,
-`Trainer.eval_metrics`) jitted and vmapped separately; training steps per
+cache off; the epoch's wall time, and its split into rollout / train from the
+trainer's own phases (`Trainer.rollout`: the epoch's evaluation and the next
+epoch's collection, two passes of one batch of episodes; `Trainer.write` +
+`Trainer.train`) jitted and vmapped separately; training steps per
 second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
 (`matmul_flops`: every dot_general after dead-code elimination, the same on
 every backend; XLA's cost analysis is printed beside it, but on a GPU it
@@ -28,7 +29,7 @@ misses the library and Triton matmuls, and of a lowered module it can be
 empty), against two matmul ceilings measured in
 the same process at the same precision (an N^3 float32 matmul, and the
 step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]); env
-steps per second in collection;
+steps collected per second of rollout (its evaluation steps are not counted);
 peak device memory; and the projected full run (init + compile + epochs x
 epoch time).
 """
@@ -429,11 +430,10 @@ class TrainerFigures:
     seeds: int
     init_s: float
     compile_s: float  # the fused epoch
-    phase_compile_s: tuple[float, float, float]
+    phase_compile_s: tuple[float, float]
     epoch_s: float
-    collect_s: float
+    rollout_s: float
     train_s: float
-    eval_s: float
     train_flops: float  # all seeds, one train phase
     collect_env_steps: int  # all seeds, one collection
     peak_gib: str
@@ -454,11 +454,20 @@ def _progress(msg: str) -> None:
 
 
 def phase_programs(tr, placed, hyper) -> dict:
-    """The trainer's three phases, each vmapped over the seeds as the epoch runs them: name -> (fn, args)."""
+    """The trainer's two phases, each vmapped over the seeds as the epoch runs them: name -> (fn, args).
+
+    rollout: this epoch's evaluation beside the next epoch's collection; train: the pending collection's buffer
+    writes, then the gradient steps. Both return (state, metrics).
+    """
+    from globex_jax.evaluate import summarize
+
+    def rollout(s):
+        s, results = tr.rollout(s)
+        return s, summarize(results)
+
     return dict(
-        collect=(jax.vmap(tr.collect), (placed,)),
-        train=(jax.vmap(lambda s, h: tr.train(s, h)), (placed, hyper)),
-        eval=(jax.vmap(tr.eval_metrics), (placed,)),
+        rollout=(jax.vmap(rollout), (placed,)),
+        train=(jax.vmap(lambda s, h: tr.train(tr.write(s), h)), (placed, hyper)),
     )
 
 
@@ -476,8 +485,8 @@ def config_from(args):
 
 
 def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool], fused: bool,
-                  phases=("collect", "train", "eval")) -> TrainerFigures:
-    """Compile and time the fused epoch and its three phases for `n_seeds` vmapped seeds."""
+                  phases=("rollout", "train")) -> TrainerFigures:
+    """Compile and time the fused epoch and its two phases for `n_seeds` vmapped seeds."""
     from globex_jax.run import Experiment, _placed, make_specs
 
     exp = Experiment(cfg, make_specs(list(range(n_seeds)), {}), env)
@@ -536,19 +545,19 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         for name in phases:
             args = (states, exp.hyper) if name == "train" else (states,)
             out, dt = timed(compiled[name], *args)
-            states = out if name == "collect" else out[0]
+            states = out[0]
             if i:
                 best[name] = min(best[name], dt)
             _progress(f"{name} {dt:.3f} s{'' if i else ' (warm-up)'}")
     best = {name: best.get(name, nan) for name in programs}
     if not fused:
-        epoch_s = best["collect"] + best["train"] + best["eval"]
+        epoch_s = best["rollout"] + best["train"]
     s = tr.sizes
     env_steps = n_seeds * cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
     figures = TrainerFigures(
         seeds=n_seeds, init_s=init_s, compile_s=compile_s,
         phase_compile_s=tuple(compile_times.get(name, nan) for name in programs),
-        epoch_s=epoch_s, collect_s=best["collect"], train_s=best["train"], eval_s=best["eval"],
+        epoch_s=epoch_s, rollout_s=best["rollout"], train_s=best["train"],
         train_flops=flops, collect_env_steps=env_steps, peak_gib=peak_memory_gib(jax.devices()[0]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
     )
@@ -571,8 +580,8 @@ def run_trainer(args) -> int:
 
     counts = parse_counts(args.seeds)
     phases = tuple(p for p in args.phases.split(",") if p)
-    if not phases or any(p not in ("collect", "train", "eval") for p in phases):
-        raise ValueError(f"--phases: a comma-separated subset of collect,train,eval; got {args.phases!r}")
+    if not phases or any(p not in ("rollout", "train") for p in phases):
+        raise ValueError(f"--phases: a comma-separated subset of rollout,train; got {args.phases!r}")
     env, cfg = config_from(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
@@ -588,11 +597,11 @@ def run_trainer(args) -> int:
     print(f"ceiling {n}^3 float32 matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
 
     header = (
-        "| seeds | compile epoch s | compile collect / train / eval s | init s | epoch s | collect s | train s "
-        "| eval s | train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
-        "| collect env steps/s | peak GiB | projected run |"
+        "| seeds | compile epoch s | compile rollout / train s | init s | epoch s | rollout s | train s "
+        "| train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
+        "| collected env steps/s of rollout | peak GiB | projected run |"
     )
-    rows = [header, "|" + "---|" * 16]
+    rows = [header, "|" + "---|" * 15]
     shapes = []
     print(header, flush=True)
     for count in counts:
@@ -603,10 +612,10 @@ def run_trainer(args) -> int:
         achieved = f.train_flops / f.train_s
         row = (
             f"| {f.seeds} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
-            f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.collect_s:.3f} | {f.train_s:.3f} | {f.eval_s:.3f} "
+            f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.rollout_s:.3f} | {f.train_s:.3f} "
             f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
             f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
-            f"| {f.collect_env_steps / f.collect_s:,.0f} | {f.peak_gib} | {_hms(f.projected_s)} |"
+            f"| {f.collect_env_steps / f.rollout_s:,.0f} | {f.peak_gib} | {_hms(f.projected_s)} |"
         )
         rows.append(row)
         print(row, flush=True)
@@ -623,8 +632,9 @@ def run_trainer(args) -> int:
         f"every {cfg.eval_every} epoch(s)",
         f"- ceilings at {prec}: {n}^3 float32 matmul {big / 1e12:.1f} TFLOP/s; step shape "
         + "; ".join(shapes),
-        "- epoch s: best of {r} fused epochs (collect + train + eval, one program); collect/train/eval s: best of "
-        "{r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
+        "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (this epoch's "
+        "evaluation beside the next epoch's collection: 2 x H sequential steps) and train s (write + gradient "
+        "steps): best of {r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
         "updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
         "beside the run); projected run: init + compile + epochs x "
@@ -745,8 +755,8 @@ def run_profile(args) -> int:
     """Compile one phase, time it, run it under the JAX profiler and print where the device time goes."""
     from globex_jax.run import Experiment, _placed, make_specs
 
-    if args.phase not in ("collect", "train", "eval"):
-        raise ValueError(f"--phase: one of collect, train, eval; got {args.phase!r}")
+    if args.phase not in ("rollout", "train"):
+        raise ValueError(f"--phase: one of rollout, train; got {args.phase!r}")
     if args.runs < 1 or args.top < 1:
         raise ValueError("--runs and --top: positive integers")
     counts = parse_counts(args.seeds)
@@ -853,8 +863,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
     p.add_argument("--ceiling-size", type=int, default=None,
                    help="N of the N^3 matmul ceiling (default 8192; 1024 on a CPU)")
-    p.add_argument("--phases", default="collect,train,eval",
-                   help="phases to compile and time apart (a subset of collect,train,eval)")
+    p.add_argument("--phases", default="rollout,train",
+                   help="phases to compile and time apart (a subset of rollout,train)")
     p.add_argument("--no-fused", action="store_true",
                    help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
     p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
@@ -862,7 +872,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("profile", help="where one phase's device time goes: kernels from the JAX profiler")
     run_flags(p, "number of vmapped seeds")
-    p.add_argument("--phase", default="train", help="collect, train or eval")
+    p.add_argument("--phase", default="train", help="rollout or train")
     p.add_argument("--repeats", type=int, default=3, help="unprofiled timed runs, best kept")
     p.add_argument("--runs", type=int, default=1, help="runs under the profiler")
     p.add_argument("--top", type=int, default=30, help="kernels listed")

@@ -51,20 +51,36 @@ class Agent:
         mu, var = jnp.zeros(batch_shape + (self.L,)), jnp.ones(batch_shape + (self.L,))
         return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
 
-    def act(self, params, key, obs, zg, zl, deterministic: bool):
+    def act(self, params, key, obs, zg, zl, deterministic):
+        """deterministic: a Python bool, or a traced bool [] (both actions are then computed, one kept)."""
         mean, log_std = self.nets.policy.apply(params["policy"], jnp.concatenate([obs, zg, zl], axis=-1))
-        if deterministic:
+        if deterministic is True:
             return jnp.tanh(mean)
-        return tanh_gaussian_sample(key, mean, log_std)[0]
+        sampled = tanh_gaussian_sample(key, mean, log_std)[0]
+        if deterministic is False:
+            return sampled
+        return jnp.where(deterministic, jnp.tanh(mean), sampled)
 
 
 def make_episode_fn(agent: Agent, deterministic: bool, auto_reset: bool):
     """episode(params, task, key, zg_mu [L], zg_var [L]) -> Episode, for one unbatched task."""
+    episode = episode_fn(agent)
+    return lambda params, task, key, zg_mu, zg_var: episode(params, task, key, zg_mu, zg_var, deterministic,
+                                                            auto_reset)
+
+
+def episode_fn(agent: Agent):
+    """episode(params, task, key, zg_mu [L], zg_var [L], deterministic, auto_reset) -> Episode, one unbatched task.
+
+    The two flags are Python bools (the program is specialised to them) or traced bools [], so that one
+    compiled episode body can run training and evaluation episodes side by side in one vmap.
+    """
     env = agent.env
     H = env.episode_length
-    auto_reset = auto_reset and env.can_terminate
 
-    def episode(params, task, key, zg_mu, zg_var):
+    def episode(params, task, key, zg_mu, zg_var, deterministic, auto_reset):
+        if not env.can_terminate:
+            auto_reset = False
         k_reset, k_zg, k_zl, key = jax.random.split(key, 4)
         state0 = env.reset(k_reset, task)
         carry0 = (
@@ -90,20 +106,21 @@ def make_episode_fn(agent: Agent, deterministic: bool, auto_reset: bool):
             valid = 1.0 - done.astype(jnp.float32)
             position = env.task_position(nxt)
             zl_next = agent.local_from_context(params, k_zl, ctx)
-            if auto_reset:
+            if auto_reset is False:
+                new_state, new_zg, new_zl, new_prev = nxt, zg, zl_next, ctx
+                new_first = jnp.zeros(())
+                new_done = done | nxt.terminated
+            else:
                 term = nxt.terminated
+                reset = term & auto_reset
                 fresh = env.reset(k_reset, task)
-                pick = lambda a, b: jnp.where(term, a, b)  # noqa: E731
+                pick = lambda a, b: jnp.where(reset, a, b)  # noqa: E731
                 new_state = jax.tree.map(pick, fresh, nxt)
                 new_zg = pick(agent.global_input(k_zg, zg_mu, zg_var), zg)
                 new_zl = pick(agent.local_initial(params, k_zl0), zl_next)
                 new_prev = pick(jnp.zeros_like(ctx), ctx)
-                new_first = term.astype(jnp.float32)
-                new_done = done
-            else:
-                new_state, new_zg, new_zl, new_prev = nxt, zg, zl_next, ctx
-                new_first = jnp.zeros(())
-                new_done = done | nxt.terminated
+                new_first = reset.astype(jnp.float32)
+                new_done = done | (term & jnp.logical_not(auto_reset))
             out = (tr, valid, position)
             return (new_state, new_zg, new_zl, new_prev, new_first, new_done, key), out
 

@@ -4,6 +4,11 @@
 member). `jax.vmap` over a stacked TrainState and stacked `Hyper` runs seeds and
 sweeps as one program; the epoch index stays unbatched so the evaluation `cond`
 is a real branch.
+
+An epoch's evaluation and the next epoch's collection use the same parameters, so
+they run side by side (globex_jax/passes.py) and the TrainState carries the rows
+collected for the next epoch: init collects epoch 0's, and epoch e writes its
+rows, trains, then evaluates and collects epoch e + 1's in one two-pass rollout.
 """
 
 from __future__ import annotations
@@ -15,7 +20,7 @@ import jax.numpy as jnp
 import optax
 from flax import struct
 
-from envs.base import MetaEnv, num_tasks, take_task
+from envs.base import MetaEnv, num_tasks
 from globex_jax import losses, replay
 from globex_jax.config import LOSS_NAMES, Config, Hyper, slots, use_next_obs
 from globex_jax.distributions import (
@@ -25,6 +30,7 @@ from globex_jax.distributions import (
 )
 from globex_jax.evaluate import make_evaluate, summarize
 from globex_jax.networks import Networks
+from globex_jax.passes import Collected, make_passes
 from globex_jax.replay import Buffer, transition_context
 from globex_jax.rollout import Agent, make_episode_fn
 
@@ -45,6 +51,7 @@ class TrainState:
     env_steps: jax.Array
     grad_steps: jax.Array
     evictions: jax.Array
+    pending: Collected  # this epoch's collection, made with the parameters the previous epoch ended with
 
 
 def group_params(params: dict) -> dict:
@@ -105,13 +112,18 @@ class Trainer:
         self.agent = Agent(cfg, self.nets, env, self.use_next_obs)
         self.sizes = sizes_for(cfg, env)
         self.train_episode = make_episode_fn(self.agent, deterministic=False, auto_reset=True)
+        s, D = self.sizes, cfg.tasks_per_epoch
+        self.passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, cfg.num_test_tasks)
+        self.collect_only = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0)
+        # Algorithm 2 on its own (the epoch runs it inside self.passes): for trajectory plots, probes and tests.
         self.evaluate = make_evaluate(self.agent)
 
     # ------------------------------------------------------------------ init
     def init(self, key: jax.Array, train_tasks, test_tasks) -> TrainState:
-        """Networks, optimisers, buffers, and the initial collection (prior z_g) for every training task."""
+        """Networks, optimisers, buffers, the initial collection (prior z_g) for every training task, and
+        epoch 0's collection (pending, written by epoch 0)."""
         cfg, s = self.cfg, self.sizes
-        k_params, k_collect, key = jax.random.split(key, 3)
+        k_params, k_collect, k_first, key = jax.random.split(key, 4)
         params = self.nets.init(k_params)
         opt = {g: _adam.init(p) for g, p in group_params(params).items()}
         n = num_tasks(train_tasks)
@@ -120,11 +132,12 @@ class Trainer:
         ctx = replay.empty_buffer(n, s.ctx_capacity, O, A, C)
         rows = self._prior_rows(params, train_tasks, jax.random.split(k_collect, n), s.initial_slots)
         rl, ctx = replay.fill(rl, rows), replay.fill(ctx, rows)
+        pending, _ = self.collect_only(params, train_tasks, None, k_first, None)
         return TrainState(
             params=params, target_v=params["v"], opt=opt, rl=rl, ctx=ctx,
             train_tasks=train_tasks, test_tasks=test_tasks, key=key,
             env_steps=jnp.asarray(n * s.initial_slots * s.H, jnp.int32),
-            grad_steps=jnp.zeros((), jnp.int32), evictions=jnp.zeros((), jnp.int32),
+            grad_steps=jnp.zeros((), jnp.int32), evictions=jnp.zeros((), jnp.int32), pending=pending,
         )
 
     def _prior_rows(self, params, tasks, keys, n_slots):
@@ -139,46 +152,13 @@ class Trainer:
         return jax.vmap(per_task)(tasks, keys)
 
     # -------------------------------------------------------------- collect
-    def collect(self, state: TrainState) -> TrainState:
-        """Algorithm 1's data collection for one epoch: `tasks_per_epoch` draws with replacement.
+    def write(self, state: TrainState) -> TrainState:
+        """Algorithm 1's buffer writes for one epoch's collection (`state.pending`, `tasks_per_epoch` draws).
 
-        Phase 1: every draw's prior episodes side by side. Phase 2: every draw's posterior
-        episodes, each with z_g from the posterior of `context_batch` rows of that draw's prior data.
+        Each draw appends its prior rows, then its posterior rows, to its task's RL buffer, and its prior
+        rows replace the task's context buffer; a task drawn twice keeps its last draw's.
         """
-        cfg, s, params = self.cfg, self.sizes, state.params
-        key, k_draw, k_passes = jax.random.split(state.key, 3)
-        D, H, P, Q = cfg.tasks_per_epoch, s.H, s.prior_slots, s.posterior_slots
-        n = max(P, Q)
-        draws = jax.random.randint(k_draw, (D,), 0, num_tasks(state.train_tasks))
-        tasks = take_task(state.train_tasks, draws)
-
-        # Both phases are passes of one scan over the same n episode slots per draw, so the
-        # episode body (the env step) is compiled once. The carry is each draw's prior rows
-        # [D, P * H] (zeros before the first pass, which uses the prior and ignores them).
-        # A pass runs all n slots; the prior pass keeps its first P, the posterior pass its first Q.
-        def run_pass(prior_rows, x):
-            phase, k = x
-
-            def per_task(task, rows, key):
-                def slot(i, k):
-                    k_ctx, k_ep = jax.random.split(k)
-                    c = transition_context(replay.sample_rows(rows, k_ctx, cfg.context_batch), self.use_next_obs)
-                    mu, var = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
-                    from_prior = (phase == 0) | (cfg.first_posterior_from_prior & (i == 0))
-                    mu, var = jnp.where(from_prior, 0.0, mu), jnp.where(from_prior, 1.0, var)
-                    return self.train_episode(params, task, k_ep, mu, var).transitions
-
-                eps = jax.vmap(slot)(jnp.arange(n), jax.random.split(key, n))
-                return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps)
-
-            rows = jax.vmap(per_task)(tasks, prior_rows, jax.random.split(k, D))
-            return jax.tree.map(lambda x: x[:, : P * H], rows), rows
-
-        O, A, C = self.env.obs_size, self.env.action_size, self.context_size
-        none = replay.empty_buffer(D, P * H, O, A, C).data
-        _, passes = jax.lax.scan(run_pass, none, (jnp.arange(2), jax.random.split(k_passes, 2)))
-        prior = jax.tree.map(lambda x: x[0, :, : P * H], passes)
-        post = jax.tree.map(lambda x: x[1, :, : Q * H], passes)
+        s, pending = self.sizes, state.pending
 
         def write(bufs, x):
             rl, ctx, evicted = bufs
@@ -187,9 +167,19 @@ class Trainer:
             rl, ev = replay.insert(rl, task, both)
             return (rl, replay.replace(ctx, task, pr), evicted + ev), None
 
-        (rl, ctx, evicted), _ = jax.lax.scan(write, (state.rl, state.ctx, state.evictions), (draws, prior, post))
-        steps = D * (s.prior_slots + s.posterior_slots) * s.H
-        return state.replace(rl=rl, ctx=ctx, evictions=evicted, key=key, env_steps=state.env_steps + steps)
+        xs = (pending.draws, pending.prior, pending.posterior)
+        (rl, ctx, evicted), _ = jax.lax.scan(write, (state.rl, state.ctx, state.evictions), xs)
+        steps = self.cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
+        return state.replace(rl=rl, ctx=ctx, evictions=evicted, env_steps=state.env_steps + steps)
+
+    def rollout(self, state: TrainState):
+        """Evaluation of the current parameters and the next epoch's collection, as one two-pass rollout.
+
+        Returns (state with the new pending collection, per-test-task evaluation results).
+        """
+        key, k_collect, k_eval = jax.random.split(state.key, 3)
+        pending, results = self.passes(state.params, state.train_tasks, state.test_tasks, k_collect, k_eval)
+        return state.replace(key=key, pending=pending), results
 
     # --------------------------------------------------------------- update
     def sample_batch(self, state: TrainState, key: jax.Array) -> Batch:
@@ -367,22 +357,23 @@ class Trainer:
             out[f"nonfinite_step/{name}"] = jnp.where(jnp.any(bad), jnp.argmax(bad), -1)
         return state, out
 
-    def eval_metrics(self, state: TrainState):
-        key, k_eval = jax.random.split(state.key)
-        return state.replace(key=key), summarize(self.evaluate(state.params, state.test_tasks, k_eval))
-
     def epoch(self, state: TrainState, hyper: Hyper, epoch_idx: jax.Array):
-        """One compiled epoch: collect, train, evaluate (when epoch_idx is an evaluation epoch).
+        """One compiled epoch: write the pending collection, train, then one rollout that evaluates (reported
+        when epoch_idx is an evaluation epoch) and collects the next epoch's rows.
 
+        The rollout's evaluation episodes run on every epoch: they share one fixed-shape batch with the
+        collection, and only their summary is selected by the `cond`. After the last epoch the pending
+        collection is never written (and not counted in env_steps).
         epoch_idx is 0-based and must stay unbatched under vmap.
         """
         cfg = self.cfg
-        state = self.collect(state)
+        state = self.write(state)
         poison = jnp.where(epoch_idx == cfg.debug_nan_epoch, jnp.nan, 0.0)
         state, metrics = self.train(state, hyper, poison)
-        do_eval = is_eval_epoch(epoch_idx, cfg)
+        state, results = self.rollout(state)
+        returns = {k: results[k] for k in ("adapt_return", "explore_return")}
         zeros = dict(adapt_return=jnp.zeros(()), adapt_return_std=jnp.zeros(()), explore_return=jnp.zeros(()))
-        state, ev = jax.lax.cond(do_eval, self.eval_metrics, lambda st: (st, zeros), state)
+        ev = jax.lax.cond(is_eval_epoch(epoch_idx, cfg), summarize, lambda r: zeros, returns)
         metrics.update(ev)
         metrics.update(env_steps=state.env_steps, grad_steps=state.grad_steps, evictions=state.evictions)
         nonfinite_params = jnp.logical_not(

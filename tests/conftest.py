@@ -37,7 +37,7 @@ class TinySetup:
         self.state = jax.jit(self.trainer.init)(key, self.train_tasks, self.test_tasks)
         self.hyper = Hyper.from_config(self.cfg)
         self.update = jax.jit(self.trainer.update)
-        self.collect = jax.jit(self.trainer.collect)
+        self.write = jax.jit(self.trainer.write)  # writes the pending collection: init's is epoch 0's
 
 
 @pytest.fixture(scope="session")

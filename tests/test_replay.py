@@ -43,11 +43,11 @@ def test_sampling_never_returns_unwritten_rows():
 
 
 def test_context_buffer_replaced_by_last_draw(tiny):
-    """After an epoch's collection, a drawn task's context buffer holds its last draw's prior data."""
+    """After an epoch's collection is written, a drawn task's context buffer holds its last draw's prior data."""
     t, st = tiny.trainer, tiny.state
     s = t.sizes
     prior_rows, per_draw = s.prior_slots * s.H, (s.prior_slots + s.posterior_slots) * s.H
-    new = tiny.collect(st)
+    new = tiny.write(st)
     draws = (np.asarray(new.rl.count) - np.asarray(st.rl.count)) // per_draw
     assert draws.sum() == tiny.cfg.tasks_per_epoch
     for task in range(tiny.cfg.num_train_tasks):
@@ -75,7 +75,7 @@ def test_collection_with_unequal_prior_and_posterior_slots(prior_steps, posterio
     t, st = setup.trainer, setup.state
     s = t.sizes
     assert (s.prior_slots, s.posterior_slots) == (prior_steps // s.H, posterior_steps // s.H)
-    new = setup.collect(st)
+    new = setup.write(st)
     per_draw = (s.prior_slots + s.posterior_slots) * s.H
     assert int(new.env_steps - st.env_steps) == per_draw
     grown = np.asarray(new.rl.count) - np.asarray(st.rl.count)
