@@ -4,17 +4,27 @@ Evaluation after epoch e's training and collection for epoch e + 1 use the same 
 dependent phases: exploration then adaptation, prior episodes then posterior episodes. So both run as the two
 passes of one `lax.scan`, each pass one vmap of the episode body over every episode of that phase:
 
-    pass 1: collection prior episodes [D x P] | exploration episodes [T x E] | padding
-    pass 2: collection posterior episodes [D x Q] | adaptation episodes [T]   | padding
+    pass 1: collection prior episodes [D x P] | exploration episodes [T x E] | initial episodes 0 .. K - 1 | padding
+    pass 2: collection posterior episodes [D x Q] | adaptation episodes [T]   | initial episodes K .. N I - 1 | padding
 
-Both passes have B = max(D P + T E, D Q + T) episodes. Each episode's `deterministic` and `auto_reset` flags
-are traced (evaluation: deterministic, no reset; collection: sampled, auto-reset), so the episode body, with the
-env step, is compiled once. A pass's z_g mean and variance per episode come from the previous pass, which is
-the scan's carry: every draw's prior rows and every test task's exploration episodes (zeros before pass 1,
-which uses the prior everywhere).
+The initial episodes (`initial_slots` I > 0, only in `Trainer.init`) are the initial collection: I prior
+episodes of every one of the N training tasks (flat index task * I + episode). They need nothing from another
+pass, so they fill both passes, K of them in pass 1 and the rest in pass 2, K chosen to make the passes as
+even as possible, and init's program holds one episode body too. Both passes have B = max(D P + T E + K,
+D Q + T + N I - K) episodes. Each episode's `deterministic` and `auto_reset` flags are traced (evaluation:
+deterministic, no reset; collection and initial: sampled, auto-reset), so the episode body, with the env step,
+is compiled once. A pass's z_g mean and variance per episode come from the previous pass, which is the scan's
+carry: every draw's prior rows and every test task's exploration episodes (zeros before pass 1, which uses the
+prior everywhere). The initial episodes always use the prior N(0, I).
 
-The keys are derived as `make_evaluate` derives them for the evaluation part, and as the two-pass collection
-of one draw over max(P, Q) slots does for the collection part, so each part gives what it would give alone.
+Keys, per part, so that each part gives what it would give alone:
+- collection (k_collect): (k_draw, k_passes) = split(k_collect); per pass split(k_passes, 2), per draw
+  split(., D), per slot split(., max(P, Q)), and each slot's key splits into (context sample, episode) keys:
+  the two-phase collection of one draw over max(P, Q) slots;
+- evaluation (k_eval): as `make_evaluate`: per test task split(k_eval, T), per pass split(., 2), per episode
+  split(., E);
+- initial (k_initial): per training task split(k_initial, N), per episode split(., I), each used as the
+  episode key as is.
 """
 
 from __future__ import annotations
@@ -42,16 +52,24 @@ class Collected:
     posterior: Any  # Transition, leaves [D, Q * H, ...]
 
 
-def layout(D: int, P: int, Q: int, T: int, E: int):
+def initial_split(D: int, P: int, Q: int, T: int, E: int, N: int, I: int) -> tuple[int, int]:
+    """(initial episodes in pass 1, in pass 2): the N I initial episodes spread to even out the two passes."""
+    first, second = D * P + T * E, D * Q + T
+    k = min(max(-(-(second + N * I - first) // 2), 0), N * I)
+    return k, N * I - k
+
+
+def layout(D: int, P: int, Q: int, T: int, E: int, N: int = 0, I: int = 0):
     """Static episode layout of the two passes: (batch B, {name: int array [2, B]}).
 
-    slot: the index into the pass's z_g / key table (collection slots first, then evaluation episodes);
-    task: the index into [the D drawn tasks, the T test tasks]; zg: the row of [D x n collection slots, T test
-    tasks] holding the episode's z_g distribution; is_eval: 1 for an evaluation episode. Padding repeats the
-    first collection slot and is dropped.
+    slot: the index into the pass's key table [D x n collection slots, T x E evaluation episodes, N x I
+    initial episodes]; task: the index into [the D drawn tasks, the T test tasks, the N training tasks];
+    zg: the row of [D x n collection slots, T test tasks, the prior] holding the episode's z_g distribution;
+    is_eval: 1 for an evaluation episode. Padding repeats the first collection slot and is dropped.
     """
     n = max(P, Q)
-    B = max(D * P + T * E, D * Q + T)
+    starts, counts = (D * P + T * E, D * Q + T), initial_split(D, P, Q, T, E, N, I)
+    B = max(s + c for s, c in zip(starts, counts))
     out = {k: np.zeros((2, B), np.int32) for k in ("slot", "task", "zg", "is_eval")}
     for p, (c, per_task) in enumerate(((P, E), (Q, 1))):
         d, i = np.divmod(np.arange(D * c), c)
@@ -61,38 +79,51 @@ def layout(D: int, P: int, Q: int, T: int, E: int):
         out["task"][p, : D * c], out["task"][p, cols] = d, D + t
         out["zg"][p, : D * c], out["zg"][p, cols] = d * n + i, D * n + t
         out["is_eval"][p, cols] = 1
+    # The initial episodes, after the evaluation episodes: flat indices 0 .. K - 1 in pass 1, the rest in pass 2.
+    for p, k in enumerate((np.arange(counts[0]), counts[0] + np.arange(counts[1]))):
+        cols = slice(starts[p], starts[p] + len(k))
+        out["slot"][p, cols], out["task"][p, cols], out["zg"][p, cols] = D * n + T * E + k, D + T + k // I, D * n + T
     return B, out
 
 
-def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_slots: int, num_test: int):
-    """passes(params, train_tasks, test_tasks, k_collect, k_eval) -> (Collected, per-test-task results).
+def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_slots: int, num_test: int,
+                initial_slots: int = 0):
+    """passes(params, train_tasks, test_tasks, k_collect, k_eval[, k_initial]) -> (Collected, per-test-task
+    results[, initial rows]).
 
     The results have make_evaluate's keys and shapes; with num_test == 0 there is no evaluation part (and
-    test_tasks and k_eval are ignored), the results are None and the episode flags are static.
+    test_tasks and k_eval are ignored), the results are None and the episode flags are static. With
+    initial_slots I > 0, passes takes k_initial too and also returns the initial collection: I prior
+    episodes of every training task, rows [N, I * H, ...] (the episodes of a task one after another).
     """
     cfg, env = agent.cfg, agent.env
-    D, P, Q, T = tasks_per_epoch, prior_slots, posterior_slots, num_test
+    D, P, Q, T, I = tasks_per_epoch, prior_slots, posterior_slots, num_test, initial_slots
     E, L, H = cfg.exploration_episodes, cfg.latent_dim, env.episode_length
     n = max(P, Q)
-    B, lay = layout(D, P, Q, T, E)
     episode = episode_fn(agent)
     O, A, C = env.obs_size, env.action_size, agent.nets.context_size
 
-    def passes(params, train_tasks, test_tasks, k_collect, k_eval):
+    def passes(params, train_tasks, test_tasks, k_collect, k_eval, k_initial=None):
+        N = num_tasks(train_tasks) if I else 0
+        B, lay = layout(D, P, Q, T, E, N, I)
         k_draw, k_passes = jax.random.split(k_collect)
         draws = jax.random.randint(k_draw, (D,), 0, num_tasks(train_tasks))
-        tasks = take_task(train_tasks, draws)
-        if T:
-            tasks = jax.tree.map(lambda a, b: jnp.concatenate([a, b], 0), tasks, test_tasks)
+        # The task table [D drawn, T test, N training tasks] and the key table [2, D n + T E + N I, 2].
+        tasks = [take_task(train_tasks, draws)] + [test_tasks] * bool(T) + [train_tasks] * bool(I)
+        tasks = jax.tree.map(lambda *a: jnp.concatenate(a, 0), *tasks)
         # Collection keys [2, D, n, 2]: pass, draw, slot, (context sample, episode).
         slot_keys = jax.vmap(lambda k: jax.vmap(lambda kd: jax.random.split(kd, n))(jax.random.split(k, D)))(
             jax.random.split(k_passes, 2))
         coll_keys = jax.vmap(jax.vmap(jax.vmap(jax.random.split)))(slot_keys)
-        ep_keys = coll_keys[:, :, :, 1].reshape(2, D * n, -1)
+        ep_keys = [coll_keys[:, :, :, 1].reshape(2, D * n, -1)]
         if T:  # evaluation keys [2, T, E] as make_evaluate splits them: task, then pass, then episode
             eval_keys = jax.vmap(lambda kt: jax.vmap(lambda kp: jax.random.split(kp, E))(jax.random.split(kt)))(
                 jax.random.split(k_eval, T))
-            ep_keys = jnp.concatenate([ep_keys, jnp.swapaxes(eval_keys, 0, 1).reshape(2, T * E, -1)], 1)
+            ep_keys.append(jnp.swapaxes(eval_keys, 0, 1).reshape(2, T * E, -1))
+        if I:  # initial keys [N, I]: task, then episode (in both passes' tables: each uses its own share)
+            init_keys = jax.vmap(lambda k: jax.random.split(k, I))(jax.random.split(k_initial, N)).reshape(N * I, -1)
+            ep_keys.append(jnp.stack([init_keys, init_keys]))
+        ep_keys = jnp.concatenate(ep_keys, 1)
         flags = (False, True) if not T else None
 
         def run_pass(carry, x):
@@ -113,6 +144,7 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
                 ctx = transition_context(explored, agent.use_next_obs)
                 mu_t, var_t = product_of_gaussians(*agent.nets.enc_g.apply(params["enc_g"], ctx), mask=explored_valid)
                 mu, var = jnp.concatenate([mu, mu_t]), jnp.concatenate([var, var_t])
+            mu, var = jnp.concatenate([mu, jnp.zeros((1, L))]), jnp.concatenate([var, jnp.ones((1, L))])  # the prior
             mu, var = mu[lay_p["zg"]], var[lay_p["zg"]]
             batch_tasks = take_task(tasks, lay_p["task"])
             keys_p = keys[lay_p["slot"]]
@@ -137,24 +169,28 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
             prior=jax.tree.map(lambda a: a[0, : D * P].reshape((D, P * H) + a.shape[3:]), eps.transitions),
             posterior=jax.tree.map(lambda a: a[1, : D * Q].reshape((D, Q * H) + a.shape[3:]), eps.transitions),
         )
-        if not T:
-            return collected, None
-        explore = jax.tree.map(lambda a: a[0, D * P: D * P + T * E].reshape((T, E) + a.shape[2:]), eps)
-        adapt = jax.tree.map(lambda a: a[1, D * Q: D * Q + T], eps)
-        results = dict(
-            adapt_return=adapt.episode_return,
-            explore_return=explore.episode_return,  # [T, E]
-            explore_zg_mu=mus[0, D * P: D * P + T * E].reshape(T, E, L),
-            explore_zg_var=vars_[0, D * P: D * P + T * E].reshape(T, E, L),
-            adapt_zg_mu=mus[1, D * Q: D * Q + T],
-            adapt_zg_var=vars_[1, D * Q: D * Q + T],
-            explore_transitions=explore.transitions,  # leaves [T, E, H, ...]
-            adapt_transitions=adapt.transitions,
-            explore_position=explore.position,
-            explore_valid=explore.valid,
-            adapt_position=adapt.position,
-            adapt_valid=adapt.valid,
-        )
-        return collected, results
+        out = (collected, None)
+        if T:
+            explore = jax.tree.map(lambda a: a[0, D * P: D * P + T * E].reshape((T, E) + a.shape[2:]), eps)
+            adapt = jax.tree.map(lambda a: a[1, D * Q: D * Q + T], eps)
+            out = (collected, dict(
+                adapt_return=adapt.episode_return,
+                explore_return=explore.episode_return,  # [T, E]
+                explore_zg_mu=mus[0, D * P: D * P + T * E].reshape(T, E, L),
+                explore_zg_var=vars_[0, D * P: D * P + T * E].reshape(T, E, L),
+                adapt_zg_mu=mus[1, D * Q: D * Q + T],
+                adapt_zg_var=vars_[1, D * Q: D * Q + T],
+                explore_transitions=explore.transitions,  # leaves [T, E, H, ...]
+                adapt_transitions=adapt.transitions,
+                explore_position=explore.position,
+                explore_valid=explore.valid,
+                adapt_position=adapt.position,
+                adapt_valid=adapt.valid,
+            ))
+        if I:  # pass 1's share then pass 2's: flat episode order, task-major
+            (k1, k2), s1, s2 = initial_split(D, P, Q, T, E, N, I), D * P + T * E, D * Q + T
+            out += (jax.tree.map(lambda a: jnp.concatenate([a[0, s1: s1 + k1], a[1, s2: s2 + k2]]).reshape(
+                (N, I * H) + a.shape[3:]), eps.transitions),)
+        return out
 
     return passes

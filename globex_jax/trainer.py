@@ -114,7 +114,9 @@ class Trainer:
         self.train_episode = make_episode_fn(self.agent, deterministic=False, auto_reset=True)
         s, D = self.sizes, cfg.tasks_per_epoch
         self.passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, cfg.num_test_tasks)
-        self.collect_only = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0)
+        # Init's rollout: the initial collection and epoch 0's collection, as the same two passes (one episode
+        # body); the initial episodes ride in pass 1 beside the collection's prior episodes.
+        self.init_passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0, s.initial_slots)
         # Algorithm 2 on its own (the epoch runs it inside self.passes): for trajectory plots, probes and tests.
         self.evaluate = make_evaluate(self.agent)
 
@@ -130,26 +132,14 @@ class Trainer:
         O, A, C = self.env.obs_size, self.env.action_size, self.context_size
         rl = replay.empty_buffer(n, s.rl_capacity, O, A, C)
         ctx = replay.empty_buffer(n, s.ctx_capacity, O, A, C)
-        rows = self._prior_rows(params, train_tasks, jax.random.split(k_collect, n), s.initial_slots)
+        pending, _, rows = self.init_passes(params, train_tasks, None, k_first, None, k_collect)
         rl, ctx = replay.fill(rl, rows), replay.fill(ctx, rows)
-        pending, _ = self.collect_only(params, train_tasks, None, k_first, None)
         return TrainState(
             params=params, target_v=params["v"], opt=opt, rl=rl, ctx=ctx,
             train_tasks=train_tasks, test_tasks=test_tasks, key=key,
             env_steps=jnp.asarray(n * s.initial_slots * s.H, jnp.int32),
             grad_steps=jnp.zeros((), jnp.int32), evictions=jnp.zeros((), jnp.int32), pending=pending,
         )
-
-    def _prior_rows(self, params, tasks, keys, n_slots):
-        """Prior episodes for a batch of tasks [D] with keys [D]: rows [D, n_slots * H, ...]."""
-        L = self.cfg.latent_dim
-        mu, var = jnp.zeros((L,)), jnp.ones((L,))
-
-        def per_task(task, key):
-            ep = jax.vmap(lambda k: self.train_episode(params, task, k, mu, var))(jax.random.split(key, n_slots))
-            return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), ep.transitions)
-
-        return jax.vmap(per_task)(tasks, keys)
 
     # -------------------------------------------------------------- collect
     def write(self, state: TrainState) -> TrainState:

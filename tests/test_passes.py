@@ -1,5 +1,6 @@
 """The epoch's fused rollout: its evaluation part is Algorithm 2 alone, its collection part Algorithm 1's
-two-phase collection alone, and the epoch program holds one episode body."""
+two-phase collection alone, and the epoch program holds one episode body; init's rollout: its initial part is
+the prior episodes of every training task alone, and init's program holds one episode body too."""
 
 import jax
 import jax.numpy as jnp
@@ -10,9 +11,10 @@ from envs.base import num_tasks, take_task
 from globex_jax import replay
 from globex_jax.config import Hyper, make_config
 from globex_jax.distributions import product_of_gaussians
-from globex_jax.passes import layout
+from globex_jax.passes import initial_split, layout
 from globex_jax.replay import transition_context
 from globex_jax.trainer import Trainer
+from tests.conftest import TinySetup
 from tests.test_replay import StopAtSeven
 
 
@@ -46,6 +48,18 @@ def reference_collection(tr, params, train_tasks, key):
         out.append(rows)
         prior_rows = jax.tree.map(lambda x: x[:, : P * H], rows)
     return draws, jax.tree.map(lambda x: x[:, : P * H], out[0]), jax.tree.map(lambda x: x[:, : Q * H], out[1])
+
+
+def reference_initial(tr, params, train_tasks, key):
+    """The initial collection on its own, as init ran it before it rode in the passes: I prior episodes of
+    every training task, keys split per task then per episode; rows [N, I * H]."""
+    L, I = tr.cfg.latent_dim, tr.sizes.initial_slots
+
+    def per_task(task, key):
+        ep = jax.vmap(lambda k: tr.train_episode(params, task, k, jnp.zeros(L), jnp.ones(L)))(jax.random.split(key, I))
+        return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), ep.transitions)
+
+    return jax.vmap(per_task)(train_tasks, jax.random.split(key, num_tasks(train_tasks)))
 
 
 def _close(a, b, what):
@@ -83,25 +97,41 @@ def test_fused_rollout_parts_match_evaluation_and_collection_alone(algo, env_cls
     np.testing.assert_array_equal(collected.draws, draws)
     _close(collected.prior, prior, "prior rows")
     _close(collected.posterior, posterior, "posterior rows")
-    only, none = jax.jit(tr.collect_only)(params, train_tasks, None, k_collect, None)
+    k_initial = jax.random.PRNGKey(4)
+    only, none, initial = jax.jit(tr.init_passes)(params, train_tasks, None, k_collect, None, k_initial)
     assert none is None
-    _close(only, collected, "collection without the evaluation episodes beside it")
-    if env_cls:  # auto-reset inside the collection slots
+    _close(only, collected, "collection with the initial episodes beside it instead of the evaluation")
+    ref = jax.jit(lambda p, t, k: reference_initial(tr, p, t, k))(params, train_tasks, k_initial)
+    assert jax.tree.map(jnp.shape, initial) == jax.tree.map(jnp.shape, ref)
+    _close(initial, ref, "initial rows")
+    if env_cls:  # auto-reset inside the collection and initial slots
         H = env.episode_length
         np.testing.assert_array_equal(np.asarray(collected.prior.is_first[0, :H]).nonzero()[0], [0, 7, 14])
+        np.testing.assert_array_equal(np.asarray(initial.is_first[-1, :H]).nonzero()[0], [0, 7, 14])
 
 
-def test_layout_covers_every_episode_once():
+@pytest.mark.parametrize("N,I", [(0, 0), (4, 3), (1, 1), (20, 2)])
+def test_layout_covers_every_episode_once(N, I):
     D, P, Q, T, E = 3, 2, 4, 5, 2
-    B, lay = layout(D, P, Q, T, E)
-    assert B == max(D * P + T * E, D * Q + T)
+    B, lay = layout(D, P, Q, T, E, N, I)
+    k1, k2 = initial_split(D, P, Q, T, E, N, I)
+    assert k1 + k2 == N * I and B == max(D * P + T * E + k1, D * Q + T + k2)
+    assert B <= -(-(D * P + T * E + D * Q + T + N * I) // 2) or min(k1, k2) == 0  # the passes as even as possible
     n = max(P, Q)
-    for p, (c, per) in enumerate(((P, E), (Q, 1))):
-        used = D * c + T * per
-        assert list(lay["is_eval"][p, : D * c]) == [0] * (D * c) and list(lay["is_eval"][p, D * c: used]) == [1] * (T * per)
+    initial_slots, initial_tasks = [], []
+    for p, (c, per, k) in enumerate(((P, E, k1), (Q, 1, k2))):
+        evals = D * c + T * per
+        used = evals + k
+        assert list(lay["is_eval"][p, : D * c]) == [0] * (D * c) and list(lay["is_eval"][p, D * c: evals]) == [1] * (T * per)
+        assert not lay["is_eval"][p, evals: used].any() and set(lay["zg"][p, evals: used]) <= {D * n + T}
         assert len(set(lay["slot"][p, :used])) == used  # no key used twice in a pass
-        np.testing.assert_array_equal(lay["task"][p, D * c: used], D + np.repeat(np.arange(T), per))
+        np.testing.assert_array_equal(lay["task"][p, D * c: evals], D + np.repeat(np.arange(T), per))
         np.testing.assert_array_equal(lay["slot"][p, : D * c], (np.arange(D)[:, None] * n + np.arange(c)).ravel())
+        initial_slots += list(lay["slot"][p, evals: used])
+        initial_tasks += list(lay["task"][p, evals: used])
+    # Over both passes: every initial episode once, in flat order (task-major), with its training task.
+    np.testing.assert_array_equal(initial_slots, D * n + T * E + np.arange(N * I))
+    np.testing.assert_array_equal(initial_tasks, D + T + np.repeat(np.arange(N), I))
 
 
 def _scans(jaxpr, length):
@@ -123,3 +153,27 @@ def test_epoch_program_holds_one_episode_body(tiny):
     assert H not in (tiny.cfg.grad_steps_per_epoch, tiny.cfg.tasks_per_epoch, 2)
     jaxpr = jax.make_jaxpr(t.epoch)(tiny.state, Hyper.from_config(tiny.cfg), jnp.int32(0))
     assert _scans(jaxpr.jaxpr, H) == 1
+
+
+def test_init_program_holds_one_episode_body(tiny):
+    t, H = tiny.trainer, tiny.env.episode_length
+    assert H not in (tiny.cfg.tasks_per_epoch, tiny.cfg.num_train_tasks, 2)
+    jaxpr = jax.make_jaxpr(t.init)(jax.random.PRNGKey(0), tiny.train_tasks, tiny.test_tasks)
+    assert _scans(jaxpr.jaxpr, H) == 1
+
+
+def test_initial_rows_fill_every_training_task(tiny):
+    setup = TinySetup(initial_steps=3 * tiny.env.episode_length - 1)  # three initial slots (tiny has one)
+    t, state, H, I = setup.trainer, setup.state, setup.env.episode_length, setup.trainer.sizes.initial_slots
+    n = num_tasks(setup.train_tasks)
+    assert I == 3
+    for buf in (state.rl, state.ctx):
+        np.testing.assert_array_equal(np.asarray(buf.count), np.full(n, I * H))
+    first = np.asarray(state.rl.data.is_first[:, : I * H])
+    for task in range(n):  # the point robot never terminates: an episode starts every H rows
+        np.testing.assert_array_equal(first[task].nonzero()[0], np.arange(I) * H)
+    assert int(state.env_steps) == n * I * H
+    # The same rows as the initial collection alone, with the key init gives it.
+    k_params, k_initial = jax.random.split(jax.random.PRNGKey(0), 4)[:2]
+    ref = jax.jit(lambda p, tt, k: reference_initial(t, p, tt, k))(t.nets.init(k_params), setup.train_tasks, k_initial)
+    _close(jax.tree.map(lambda a: a[:, : I * H], state.rl.data), ref, "initial rows in the RL buffer")
