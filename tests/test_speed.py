@@ -161,7 +161,7 @@ def test_trainer_tool_writes_no_persistent_cache(tmp_path):
                JAX_PLATFORMS="cpu")
     # cheetah-vel: building an MJX env runs (and so compiles) small JAX ops before the tool's own work starts
     cmd = [sys.executable, "-m", "experiments.speed", "trainer", "--env", "cheetah-vel", "--preset", "tiny",
-           "--seeds", "1", "--no-fused", "--phases", "collect", "--repeats", "1", "--ceiling-size", "64", "--out", ""]
+           "--seeds", "1", "--no-fused", "--phases", "rollout", "--repeats", "1", "--ceiling-size", "64", "--out", ""]
     done = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
