@@ -32,7 +32,7 @@ from globex_jax.evaluate import make_evaluate, summarize
 from globex_jax.networks import Networks
 from globex_jax.passes import Collected, make_passes
 from globex_jax.replay import Buffer, transition_context
-from globex_jax.rollout import Agent, make_episode_fn
+from globex_jax.rollout import Agent
 
 GROUPS = ("encoder", "q", "v", "policy", "club")
 _adam = optax.scale_by_adam()
@@ -111,7 +111,6 @@ class Trainer:
         self.nets = Networks(cfg, O, A, self.context_size)
         self.agent = Agent(cfg, self.nets, env, self.use_next_obs)
         self.sizes = sizes_for(cfg, env)
-        self.train_episode = make_episode_fn(self.agent, deterministic=False, auto_reset=True)
         s, D = self.sizes, cfg.tasks_per_epoch
         self.passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, cfg.num_test_tasks)
         # Init's rollout: the initial collection and epoch 0's collection, as the same two passes (one episode

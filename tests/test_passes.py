@@ -13,6 +13,7 @@ from globex_jax.config import Hyper, make_config
 from globex_jax.distributions import product_of_gaussians
 from globex_jax.passes import initial_split, layout
 from globex_jax.replay import transition_context
+from globex_jax.rollout import make_episode_fn
 from globex_jax.trainer import Trainer
 from tests.conftest import TinySetup
 from tests.test_replay import StopAtSeven
@@ -39,7 +40,7 @@ def reference_collection(tr, params, train_tasks, key):
                     mu, var = product_of_gaussians(*tr.nets.enc_g.apply(params["enc_g"], c))
                     first = cfg.first_posterior_from_prior & (i == 0)
                     mu, var = jnp.where(first, 0.0, mu), jnp.where(first, 1.0, var)
-                return tr.train_episode(params, task, k_ep, mu, var).transitions
+                return train_episode(tr)(params, task, k_ep, mu, var).transitions
 
             eps = jax.vmap(slot)(jnp.arange(n), jax.random.split(key, n))
             return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), eps)
@@ -50,13 +51,19 @@ def reference_collection(tr, params, train_tasks, key):
     return draws, jax.tree.map(lambda x: x[:, : P * H], out[0]), jax.tree.map(lambda x: x[:, : Q * H], out[1])
 
 
+def train_episode(tr):
+    """A training episode on its own (sampled actions, auto-reset), as the collection ran it before the passes."""
+    return make_episode_fn(tr.agent, deterministic=False, auto_reset=True)
+
+
 def reference_initial(tr, params, train_tasks, key):
     """The initial collection on its own, as init ran it before it rode in the passes: I prior episodes of
     every training task, keys split per task then per episode; rows [N, I * H]."""
     L, I = tr.cfg.latent_dim, tr.sizes.initial_slots
 
     def per_task(task, key):
-        ep = jax.vmap(lambda k: tr.train_episode(params, task, k, jnp.zeros(L), jnp.ones(L)))(jax.random.split(key, I))
+        episode = train_episode(tr)
+        ep = jax.vmap(lambda k: episode(params, task, k, jnp.zeros(L), jnp.ones(L)))(jax.random.split(key, I))
         return jax.tree.map(lambda x: x.reshape((-1,) + x.shape[2:]), ep.transitions)
 
     return jax.vmap(per_task)(train_tasks, jax.random.split(key, num_tasks(train_tasks)))
