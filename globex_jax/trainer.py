@@ -123,7 +123,7 @@ class Trainer:
     def init(self, key: jax.Array, train_tasks, test_tasks) -> TrainState:
         """Networks, optimisers, buffers, the initial collection (prior z_g) for every training task, and
         epoch 0's collection (pending, written by epoch 0)."""
-        cfg, s = self.cfg, self.sizes
+        s = self.sizes
         k_params, k_collect, k_first, key = jax.random.split(key, 4)
         params = self.nets.init(k_params)
         opt = {g: _adam.init(p) for g, p in group_params(params).items()}
