@@ -21,8 +21,7 @@ Keys, per part, so that each part gives what it would give alone:
 - collection (k_collect): (k_draw, k_passes) = split(k_collect); per pass split(k_passes, 2), per draw
   split(., D), per slot split(., max(P, Q)), and each slot's key splits into (context sample, episode) keys:
   the two-phase collection of one draw over max(P, Q) slots;
-- evaluation (k_eval): as `make_evaluate`: per test task split(k_eval, T), per pass split(., 2), per episode
-  split(., E);
+- evaluation (k_eval): per test task split(k_eval, T), per pass split(., 2), per episode split(., E);
 - initial (k_initial): per training task split(k_initial, N), per episode split(., I), each used as the
   episode key as is.
 """
@@ -65,7 +64,8 @@ def layout(D: int, P: int, Q: int, T: int, E: int, N: int = 0, I: int = 0):
     slot: the index into the pass's key table [D x n collection slots, T x E evaluation episodes, N x I
     initial episodes]; task: the index into [the D drawn tasks, the T test tasks, the N training tasks];
     zg: the row of [D x n collection slots, T test tasks, the prior] holding the episode's z_g distribution;
-    is_eval: 1 for an evaluation episode. Padding repeats the first collection slot and is dropped.
+    is_eval: 1 for an evaluation episode. Padding repeats entry 0 of each table (the first collection slot, or
+    with D = 0 the first evaluation episode) and is dropped.
     """
     n = max(P, Q)
     starts, counts = (D * P + T * E, D * Q + T), initial_split(D, P, Q, T, E, N, I)
@@ -91,8 +91,10 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
     """passes(params, train_tasks, test_tasks, k_collect, k_eval[, k_initial]) -> (Collected, per-test-task
     results[, initial rows]).
 
-    The results have make_evaluate's keys and shapes; with num_test == 0 there is no evaluation part (and
-    test_tasks and k_eval are ignored), the results are None and the episode flags are static. With
+    The results are Algorithm 2's per test task; `make_evaluate` is this with tasks_per_epoch == 0, where
+    Collected holds zero-size arrays and train_tasks and k_collect give nothing else. With num_test == 0 there
+    is no evaluation part (and test_tasks and k_eval are ignored) and the results are None. Where all episodes
+    are of one kind (no evaluation part, or nothing else), the episode flags are static. With
     initial_slots I > 0, passes takes k_initial too and also returns the initial collection: I prior
     episodes of every training task, rows [N, I * H, ...] (the episodes of a task one after another).
     """
@@ -115,8 +117,8 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
         slot_keys = jax.vmap(lambda k: jax.vmap(lambda kd: jax.random.split(kd, n))(jax.random.split(k, D)))(
             jax.random.split(k_passes, 2))
         coll_keys = jax.vmap(jax.vmap(jax.vmap(jax.random.split)))(slot_keys)
-        ep_keys = [coll_keys[:, :, :, 1].reshape(2, D * n, -1)]
-        if T:  # evaluation keys [2, T, E] as make_evaluate splits them: task, then pass, then episode
+        ep_keys = [coll_keys[:, :, :, 1].reshape((2, D * n) + coll_keys.shape[4:])]  # no -1: D n may be 0
+        if T:  # evaluation keys [2, T, E]: task, then pass, then episode
             eval_keys = jax.vmap(lambda kt: jax.vmap(lambda kp: jax.random.split(kp, E))(jax.random.split(kt)))(
                 jax.random.split(k_eval, T))
             ep_keys.append(jnp.swapaxes(eval_keys, 0, 1).reshape(2, T * E, -1))
@@ -124,7 +126,8 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
             init_keys = jax.vmap(lambda k: jax.random.split(k, I))(jax.random.split(k_initial, N)).reshape(N * I, -1)
             ep_keys.append(jnp.stack([init_keys, init_keys]))
         ep_keys = jnp.concatenate(ep_keys, 1)
-        flags = (False, True) if not T else None
+        # Static flags where all episodes are of one kind: collection and initial only, or evaluation only.
+        flags = (False, True) if not T else (True, False) if not (D or I) else None
 
         def run_pass(carry, x):
             prior_rows, explored, explored_valid = carry
