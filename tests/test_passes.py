@@ -51,6 +51,32 @@ def reference_collection(tr, params, train_tasks, key):
     return draws, jax.tree.map(lambda x: x[:, : P * H], out[0]), jax.tree.map(lambda x: x[:, : Q * H], out[1])
 
 
+def reference_evaluation(tr, params, test_tasks, key):
+    """Algorithm 2 on its own, one test task after another, with the keys split as the passes document: per
+    test task split(key, T), per pass split(., 2), per episode split(., E) (the adaptation episode takes the
+    first). Explore E episodes from the prior, infer z_g from their unmasked transitions, adapt once."""
+    cfg, H = tr.cfg, tr.sizes.H
+    E, L = cfg.exploration_episodes, cfg.latent_dim
+    episode = make_episode_fn(tr.agent, deterministic=True, auto_reset=False)
+    out = []
+    for i, k in enumerate(jax.random.split(key, num_tasks(test_tasks))):
+        task, (k_explore, k_adapt) = take_task(test_tasks, i), jax.random.split(k)
+        prior = jnp.zeros(L), jnp.ones(L)
+        explore = jax.vmap(lambda kk: episode(params, task, kk, *prior))(jax.random.split(k_explore, E))
+        ctx = transition_context(explore.transitions, tr.use_next_obs).reshape(E * H, -1)
+        post = product_of_gaussians(*tr.nets.enc_g.apply(params["enc_g"], ctx), mask=explore.valid.reshape(-1))
+        adapt = episode(params, task, jax.random.split(k_adapt, E)[0], *post)
+        out.append(dict(
+            adapt_return=adapt.episode_return, explore_return=explore.episode_return,
+            explore_zg_mu=jnp.broadcast_to(prior[0], (E, L)), explore_zg_var=jnp.broadcast_to(prior[1], (E, L)),
+            adapt_zg_mu=post[0], adapt_zg_var=post[1],
+            explore_transitions=explore.transitions, adapt_transitions=adapt.transitions,
+            explore_position=explore.position, explore_valid=explore.valid,
+            adapt_position=adapt.position, adapt_valid=adapt.valid,
+        ))
+    return jax.tree.map(lambda *a: jnp.stack(a), *out)
+
+
 def train_episode(tr):
     """A training episode on its own (sampled actions, auto-reset), as the collection ran it before the passes."""
     return make_episode_fn(tr.agent, deterministic=False, auto_reset=True)
@@ -91,11 +117,13 @@ def test_fused_rollout_parts_match_evaluation_and_collection_alone(algo, env_cls
     k_collect, k_eval = jax.random.PRNGKey(2), jax.random.PRNGKey(3)
 
     collected, results = jax.jit(tr.passes)(params, train_tasks, test_tasks, k_collect, k_eval)
-    alone = jax.jit(tr.evaluate)(params, test_tasks, k_eval)
-    assert set(results) == set(alone)
-    for k in alone:
-        assert jax.tree.map(jnp.shape, results[k]) == jax.tree.map(jnp.shape, alone[k]), k
-        _close(results[k], alone[k], k)
+    alone = jax.jit(tr.evaluate)(params, test_tasks, k_eval)  # the passes with no collection part
+    ref_eval = jax.jit(lambda p, t, k: reference_evaluation(tr, p, t, k))(params, test_tasks, k_eval)
+    assert set(results) == set(alone) == set(ref_eval)
+    for k in ref_eval:  # the evaluation beside the collection, and alone, are each Algorithm 2 alone
+        for got, what in ((results, "beside the collection"), (alone, "alone")):
+            assert jax.tree.map(jnp.shape, got[k]) == jax.tree.map(jnp.shape, ref_eval[k]), (k, what)
+            _close(got[k], ref_eval[k], f"{k}, evaluation {what}")
     if env_cls:  # the evaluation episodes did stop at the termination: steps after it are masked
         assert float(np.asarray(alone["adapt_valid"]).sum(-1).max()) == 7.0
 
