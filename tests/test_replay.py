@@ -2,7 +2,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from flax import struct
 
 from envs.base import EnvState
 from envs.point_robot import PointRobot
