@@ -17,6 +17,11 @@ is compiled once. A pass's z_g mean and variance per episode come from the previ
 carry: every draw's prior rows and every test task's exploration episodes (zeros before pass 1, which uses the
 prior everywhere). The initial episodes always use the prior N(0, I).
 
+With eval_every > 1, `Trainer.rollout` runs these passes only on evaluation epochs: a `lax.cond` on the
+(unbatched) epoch index chooses between them and the passes with no evaluation part (num_test 0, static
+flags), so a non-evaluation epoch runs no evaluation episodes. The collection's keys are split the same in
+both, so it collects the same rows whichever runs. With eval_every 1 there is no such `cond`.
+
 Keys, per part, so that each part gives what it would give alone:
 - collection (k_collect): (k_draw, k_passes) = split(k_collect); per pass split(k_passes, 2), per draw
   split(., D), per slot split(., max(P, Q)), and each slot's key splits into (context sample, episode) keys:

@@ -9,6 +9,8 @@ An epoch's evaluation and the next epoch's collection use the same parameters, s
 they run side by side (globex_jax/passes.py) and the TrainState carries the rows
 collected for the next epoch: init collects epoch 0's, and epoch e writes its
 rows, trains, then evaluates and collects epoch e + 1's in one two-pass rollout.
+With eval_every > 1 a non-evaluation epoch's rollout is the collection alone,
+chosen by that `cond`.
 """
 
 from __future__ import annotations
@@ -113,6 +115,10 @@ class Trainer:
         self.sizes = sizes_for(cfg, env)
         s, D = self.sizes, cfg.tasks_per_epoch
         self.passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, cfg.num_test_tasks)
+        # With eval_every > 1 a non-evaluation epoch's rollout is the collection alone: the same passes with no
+        # evaluation part (each part gives what it would give alone, so the collection is the same).
+        self.collect_passes = (make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0)
+                               if cfg.eval_every > 1 else None)
         # Init's rollout: the initial collection and epoch 0's collection, as the same two passes (one episode
         # body); the initial episodes ride in pass 1 beside the collection's prior episodes.
         self.init_passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0, s.initial_slots)
@@ -161,14 +167,36 @@ class Trainer:
         steps = self.cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
         return state.replace(rl=rl, ctx=ctx, evictions=evicted, env_steps=state.env_steps + steps)
 
-    def rollout(self, state: TrainState):
-        """Evaluation of the current parameters and the next epoch's collection, as one two-pass rollout.
+    def rollout(self, state: TrainState, epoch_idx: jax.Array):
+        """The next epoch's collection, beside this epoch's evaluation (Algorithm 2) on an evaluation epoch.
 
-        Returns (state with the new pending collection, per-test-task evaluation results).
+        Returns (state with the new pending collection, the evaluation summary: adapt_return, adapt_return_std
+        and explore_return, zeros on a non-evaluation epoch). With eval_every == 1 every epoch evaluates: one
+        rollout of both parts, its summary kept by a `lax.cond` on `is_eval_epoch`. With eval_every > 1 the
+        `lax.cond` is around the rollout: an evaluation epoch runs both parts and summarizes, any other epoch
+        runs the collection alone (`collect_passes`, static episode flags), so its evaluation episodes are not
+        run. Both branches split the same keys, so the collection does not depend on the branch taken.
+        epoch_idx must stay unbatched under vmap, so that the `cond` stays a real branch.
         """
         key, k_collect, k_eval = jax.random.split(state.key, 3)
-        pending, results = self.passes(state.params, state.train_tasks, state.test_tasks, k_collect, k_eval)
-        return state.replace(key=key, pending=pending), results
+        args = (state.params, state.train_tasks, state.test_tasks, k_collect, k_eval)
+
+        def zeros():  # the summary of a non-evaluation epoch
+            return dict(adapt_return=jnp.zeros(()), adapt_return_std=jnp.zeros(()), explore_return=jnp.zeros(()))
+
+        def evaluate_and_collect(a):
+            pending, results = self.passes(*a)
+            return pending, summarize({k: results[k] for k in ("adapt_return", "explore_return")})
+
+        if self.collect_passes is None:  # eval_every == 1: no cond around the rollout, one episode body
+            pending, results = self.passes(*args)
+            returns = {k: results[k] for k in ("adapt_return", "explore_return")}
+            no_summary = zeros()
+            ev = jax.lax.cond(is_eval_epoch(epoch_idx, self.cfg), summarize, lambda r: no_summary, returns)
+        else:
+            pending, ev = jax.lax.cond(is_eval_epoch(epoch_idx, self.cfg), evaluate_and_collect,
+                                       lambda a: (self.collect_passes(*a)[0], zeros()), args)
+        return state.replace(key=key, pending=pending), ev
 
     # --------------------------------------------------------------- update
     def sample_batch(self, state: TrainState, key: jax.Array) -> Batch:
@@ -347,22 +375,20 @@ class Trainer:
         return state, out
 
     def epoch(self, state: TrainState, hyper: Hyper, epoch_idx: jax.Array):
-        """One compiled epoch: write the pending collection, train, then one rollout that evaluates (reported
-        when epoch_idx is an evaluation epoch) and collects the next epoch's rows.
+        """One compiled epoch: write the pending collection, train, then one rollout that collects the next
+        epoch's rows and, when epoch_idx is an evaluation epoch, evaluates (`Trainer.rollout`).
 
-        The rollout's evaluation episodes run on every epoch: they share one fixed-shape batch with the
-        collection, and only their summary is selected by the `cond`. After the last epoch the pending
-        collection is never written (and not counted in env_steps).
-        epoch_idx is 0-based and must stay unbatched under vmap.
+        With eval_every == 1 the evaluation episodes share one fixed-shape batch with the collection on every
+        epoch. With eval_every > 1 a `lax.cond` on `is_eval_epoch` chooses the rollout: with the evaluation
+        part, or the collection alone (the summary metrics are then zeros); the collection, and so the training
+        trajectory, is the same either way. After the last epoch the pending collection is never written (and
+        not counted in env_steps). epoch_idx is 0-based and must stay unbatched under vmap.
         """
         cfg = self.cfg
         state = self.write(state)
         poison = jnp.where(epoch_idx == cfg.debug_nan_epoch, jnp.nan, 0.0)
         state, metrics = self.train(state, hyper, poison)
-        state, results = self.rollout(state)
-        returns = {k: results[k] for k in ("adapt_return", "explore_return")}
-        zeros = dict(adapt_return=jnp.zeros(()), adapt_return_std=jnp.zeros(()), explore_return=jnp.zeros(()))
-        ev = jax.lax.cond(is_eval_epoch(epoch_idx, cfg), summarize, lambda r: zeros, returns)
+        state, ev = self.rollout(state, epoch_idx)
         metrics.update(ev)
         metrics.update(env_steps=state.env_steps, grad_steps=state.grad_steps, evictions=state.evictions)
         nonfinite_params = jnp.logical_not(
