@@ -19,9 +19,10 @@ BENCHMARKS.md with the machine, library versions, command and git commit.
 in `--seeds` (that many seeds vmapped in one program, as `experiments.train`
 runs them), the compile time of the fused epoch with the persistent compilation
 cache off; the epoch's wall time, and its split into rollout / train from the
-trainer's own phases (`Trainer.rollout`: the epoch's evaluation and the next
-epoch's collection, two passes of one batch of episodes; `Trainer.write` +
-`Trainer.train`) jitted and vmapped separately; training steps per
+trainer's own phases (`Trainer.rollout`: the next epoch's collection, beside the
+epoch's evaluation on an evaluation epoch, two passes of one batch of episodes;
+`Trainer.write` + `Trainer.train`) jitted and vmapped separately, all of epoch 0
+(an evaluation epoch only with eval_every 1: the note says which); training steps per
 second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
 (`matmul_flops`: every dot_general after dead-code elimination, the same on
 every backend; XLA's cost analysis is printed beside it, but on a GPU it
@@ -453,22 +454,27 @@ def _progress(msg: str) -> None:
     print(f"  {msg}", file=sys.stderr, flush=True)
 
 
-def phase_programs(tr, placed, hyper) -> dict:
+def phase_programs(tr, placed, hyper, epoch_idx) -> dict:
     """The trainer's two phases, each vmapped over the seeds as the epoch runs them: name -> (fn, args).
 
-    rollout: this epoch's evaluation beside the next epoch's collection; train: the pending collection's buffer
-    writes, then the gradient steps. Both return (state, metrics).
+    rollout: the next epoch's collection, beside this epoch's evaluation on an evaluation epoch (`epoch_idx`,
+    unbatched as in the epoch); train: the pending collection's buffer writes, then the gradient steps. Both
+    return (state, metrics).
     """
-    from globex_jax.evaluate import summarize
-
-    def rollout(s):
-        s, results = tr.rollout(s)
-        return s, summarize(results)
-
     return dict(
-        rollout=(jax.vmap(rollout), (placed,)),
+        rollout=(jax.vmap(tr.rollout, in_axes=(0, None)), (placed, epoch_idx)),
         train=(jax.vmap(lambda s, h: tr.train(tr.write(s), h)), (placed, hyper)),
     )
+
+
+def timed_epoch_kind(cfg) -> str:
+    """What the timed epoch 0 is: an evaluation epoch, or one whose rollout collects alone."""
+    from globex_jax.trainer import is_eval_epoch
+
+    if bool(is_eval_epoch(0, cfg)):
+        return "an evaluation epoch (its rollout runs the evaluation episodes beside the collection)"
+    return (f"a non-evaluation epoch (eval_every {cfg.eval_every}: its rollout is the collection alone, no "
+            "evaluation episodes)")
 
 
 def config_from(args):
@@ -496,6 +502,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     init_s = time.perf_counter() - t0
     _progress(f"{n_seeds} seed(s): init (compile + initial collection) {init_s:.1f} s")
     placed = _placed(states)
+    _progress(f"timing epoch 0: {timed_epoch_kind(cfg)}")
 
     def timed(fn, *args):
         t = time.perf_counter()
@@ -506,7 +513,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     if fused:
         compile_s = exp.compile(states)
         _progress(f"fused epoch compiled in {compile_s:.1f} s")
-        ep = jax.device_put(np.int32(0))  # epoch 0 evaluates with eval_every=1 (the paper's)
+        # epoch 0 evaluates with eval_every=1 (the paper's); with eval_every > 1 it only collects
+        ep = jax.device_put(np.int32(0))
         (states, _), _ = timed(exp._compiled, states, exp.hyper, ep)  # first execution: allocations
         epoch_s = float("inf")
         for _ in range(repeats):
@@ -523,7 +531,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         return c, time.perf_counter() - t
 
     nan = float("nan")
-    programs = phase_programs(tr, placed, exp.hyper)
+    ep0 = jnp.int32(0)  # the epoch timed, as the fused epoch above
+    programs = phase_programs(tr, placed, exp.hyper, ep0)
     compiled, compile_times = {}, {}
     for name in phases:
         compiled[name], compile_times[name] = compile_phase(name, programs[name][0], *programs[name][1])
@@ -543,7 +552,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     best = {name: float("inf") for name in phases}
     for i in range(repeats + 1):  # the first round warms up (first executions allocate)
         for name in phases:
-            args = (states, exp.hyper) if name == "train" else (states,)
+            args = (states, exp.hyper) if name == "train" else (states, ep0)
             out, dt = timed(compiled[name], *args)
             states = out[0]
             if i:
@@ -628,10 +637,11 @@ def run_trainer(args) -> int:
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "
         f"every {cfg.eval_every} epoch(s)",
+        f"- epoch s and rollout s time epoch 0: {timed_epoch_kind(cfg)}",
         f"- ceilings at {prec}: {n}^3 float32 matmul {big / 1e12:.1f} TFLOP/s; step shape "
         + "; ".join(shapes),
-        "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (this epoch's "
-        "evaluation beside the next epoch's collection: 2 x H sequential steps) and train s (write + gradient "
+        "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (the next epoch's "
+        "collection, beside this epoch's evaluation on an evaluation epoch: 2 x H sequential steps) and train s (write + gradient "
         "steps): best of {r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
         "updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
@@ -768,12 +778,13 @@ def run_profile(args) -> int:
     states = jax.block_until_ready(exp.init_state())
     init_s = time.perf_counter() - t0
     placed = _placed(states)
-    fn, fargs = phase_programs(tr, placed, exp.hyper)[args.phase]
+    ep0 = jnp.int32(0)  # what speed trainer times: see timed_epoch_kind
+    fn, fargs = phase_programs(tr, placed, exp.hyper, ep0)[args.phase]
     t0 = time.perf_counter()
     lowered = jax.jit(fn).lower(*fargs)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
-    call_args = (states, exp.hyper) if args.phase == "train" else (states,)
+    call_args = (states, exp.hyper) if args.phase == "train" else (states, ep0)
     wall_s = _best_s(compiled, *call_args, repeats=args.repeats)
     os.makedirs(args.trace_dir, exist_ok=True)
     hlo_text = compiled.as_text()
@@ -814,7 +825,8 @@ def run_profile(args) -> int:
         f"- versions: {versions()}",
         f"- command: `{command}`; git commit: {git_commit()}",
         f"- {cfg.env} {cfg.algo}, preset {args.preset}, {seeds} seed(s), matmul_precision {cfg.matmul_precision}, "
-        f"phase {args.phase}" + (f" ({steps} gradient steps)" if args.phase == "train" else ""),
+        f"phase {args.phase}" + (f" ({steps} gradient steps)" if args.phase == "train"
+                                 else f" of epoch 0, {timed_epoch_kind(cfg)}"),
         f"- init {init_s:.1f} s; phase compile {compile_s:.1f} s (persistent cache off); unprofiled wall "
         f"{wall_s:.4f} s a run (best of {args.repeats}), {1e6 * wall_s / steps:.1f} us a {per}",
         f"- profiled ({args.runs} run(s)): {summary['kernels'] / steps:.1f} kernels a {per}, "
