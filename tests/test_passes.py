@@ -212,3 +212,39 @@ def test_initial_rows_fill_every_training_task(tiny):
     k_params, k_initial = jax.random.split(jax.random.PRNGKey(0), 4)[:2]
     ref = jax.jit(lambda p, tt, k: reference_initial(t, p, tt, k))(t.nets.init(k_params), setup.train_tasks, k_initial)
     _close(jax.tree.map(lambda a: a[:, : I * H], state.rl.data), ref, "initial rows in the RL buffer")
+
+
+def _cond_branch_scans(jaxpr, length):
+    """[(scans of `length` in each branch) for every `cond` in `jaxpr`, nested ones included]."""
+    found = []
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "cond":
+            found.append(tuple(_scans(b.jaxpr, length) for b in eqn.params["branches"]))
+        for v in eqn.params.values():
+            for sub in v if isinstance(v, (tuple, list)) else (v,):
+                if hasattr(sub, "jaxpr"):
+                    found += _cond_branch_scans(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr, length)
+                elif hasattr(sub, "eqns"):
+                    found += _cond_branch_scans(sub, length)
+    return found
+
+
+@pytest.mark.parametrize("eval_every", [1, 2])
+def test_vmapped_epoch_chooses_the_rollout_by_a_real_cond(eval_every):
+    """With eval_every > 1 the seeds-vmapped epoch (Experiment's in_axes (0, 0, None)) holds a `cond` whose two
+    branches are the rollout with and without its evaluation part, each one episode body; with eval_every 1
+    no `cond` holds a rollout and the program holds one episode body, as before."""
+    from globex_jax.run import Experiment, make_specs
+    from tests.conftest import tiny_config
+
+    cfg, env = tiny_config(eval_every=eval_every, epochs=4)
+    H = env.episode_length
+    assert H not in (cfg.grad_steps_per_epoch, cfg.tasks_per_epoch, 2)
+    exp = Experiment(cfg, make_specs([0, 1], {}), env)
+    epoch = jax.vmap(exp.trainer.epoch, in_axes=(0, 0, None))
+    jaxpr = jax.make_jaxpr(epoch)(exp.abstract_state(), exp.hyper, jnp.int32(0)).jaxpr
+    rollouts = [c for c in _cond_branch_scans(jaxpr, H) if any(c)]
+    if eval_every == 1:
+        assert rollouts == [] and _scans(jaxpr, H) == 1
+    else:  # a real cond: a cond on a batched predicate would have become a select of both branches
+        assert rollouts == [(1, 1)] and _scans(jaxpr, H) == 2

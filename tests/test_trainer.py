@@ -86,3 +86,44 @@ def test_evaluation_explores_with_prior_then_adapts_with_posterior(tiny):
         np.testing.assert_allclose(res["adapt_zg_var"][i], var, rtol=1e-4)
     assert res["adapt_return"].shape == (n,) and res["explore_return"].shape == (n, E)
     np.testing.assert_allclose(res["adapt_return"], np.asarray(res["adapt_transitions"].reward).sum(-1), rtol=1e-5)
+
+
+def test_skipped_evaluation_leaves_the_training_trajectory_unchanged():
+    """eval_every=2 runs the evaluation episodes only on evaluation epochs; the collection (same keys, each
+    part of the rollout gives what it would give alone) and so the training are those of eval_every=1.
+
+    Exact (bit for bit): the losses and counters of every epoch and the final state. To rtol 1e-6 and atol
+    1e-5: an evaluation epoch's three summary scalars. They are reductions over the test episodes (T = 2 tasks,
+    E = 2 exploration episodes), made inside the cond's branch with eval_every=2 and outside it with
+    eval_every=1, and XLA may order those sums differently (seen: explore_return 1 float32 ulp apart). The
+    returns have one sign (the point robot's rewards are negative distances) and a size near 20, so a
+    reordered mean of 4 is within a few ulps (rtol 1e-6 is about 8); atol 1e-5, about 1e-6 of the returns'
+    size, covers the std, whose rounding scales with the returns rather than with itself.
+    """
+    from globex_jax.run import Experiment, make_specs
+    from tests.conftest import tiny_config
+
+    runs = {}
+    for every in (1, 2):
+        cfg, env = tiny_config(eval_every=every, epochs=4)
+        exp = Experiment(cfg, make_specs([0, 1], {}), env)
+        states, metrics = exp.init_state(), []
+        for e in range(cfg.epochs):
+            states, m = exp.epoch(states, e)
+            metrics.append(m)
+        runs[every] = states, metrics
+    (s1, m1), (s2, m2) = runs[1], runs[2]
+    summary = ("adapt_return", "adapt_return_std", "explore_return")
+    for e, (a, b) in enumerate(zip(m1, m2)):
+        assert set(a) == set(b)
+        evaluated = e in (1, 3)  # (e + 1) % 2 == 0, and the last epoch
+        assert not evaluated or np.all(a["adapt_return"] != 0)
+        for k in a:
+            if k not in summary:
+                np.testing.assert_array_equal(b[k], a[k], err_msg=f"epoch {e}: {k}")
+            elif evaluated:
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-5, err_msg=f"epoch {e}: {k}")
+            else:
+                np.testing.assert_array_equal(b[k], np.zeros(2), err_msg=f"epoch {e}: {k}")
+    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
