@@ -169,17 +169,22 @@ def test_layout_covers_every_episode_once(N, I):
     np.testing.assert_array_equal(initial_tasks, D + T + np.repeat(np.arange(N), I))
 
 
+def _inner_jaxprs(eqn):
+    """The jaxprs an equation holds (a scan's body, a cond's branches, a pjit's callee, ...)."""
+    for v in eqn.params.values():
+        for sub in v if isinstance(v, (tuple, list)) else (v,):
+            if hasattr(sub, "jaxpr"):
+                yield sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr
+            elif hasattr(sub, "eqns"):
+                yield sub
+
+
 def _scans(jaxpr, length):
     count = 0
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "scan" and eqn.params["length"] == length:
             count += 1
-        for v in eqn.params.values():
-            for sub in v if isinstance(v, (tuple, list)) else (v,):
-                if hasattr(sub, "jaxpr"):
-                    count += _scans(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr, length)
-                elif hasattr(sub, "eqns"):
-                    count += _scans(sub, length)
+        count += sum(_scans(sub, length) for sub in _inner_jaxprs(eqn))
     return count
 
 
@@ -220,12 +225,8 @@ def _cond_branch_scans(jaxpr, length):
     for eqn in jaxpr.eqns:
         if eqn.primitive.name == "cond":
             found.append(tuple(_scans(b.jaxpr, length) for b in eqn.params["branches"]))
-        for v in eqn.params.values():
-            for sub in v if isinstance(v, (tuple, list)) else (v,):
-                if hasattr(sub, "jaxpr"):
-                    found += _cond_branch_scans(sub.jaxpr if hasattr(sub.jaxpr, "eqns") else sub.jaxpr.jaxpr, length)
-                elif hasattr(sub, "eqns"):
-                    found += _cond_branch_scans(sub, length)
+        for sub in _inner_jaxprs(eqn):
+            found += _cond_branch_scans(sub, length)
     return found
 
 
