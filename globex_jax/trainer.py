@@ -172,10 +172,10 @@ class Trainer:
 
         Returns (state with the new pending collection, the evaluation summary: adapt_return, adapt_return_std
         and explore_return, zeros on a non-evaluation epoch). With eval_every == 1 every epoch evaluates: one
-        rollout of both parts, its summary kept by a `lax.cond` on `is_eval_epoch`. With eval_every > 1 the
-        `lax.cond` is around the rollout: an evaluation epoch runs both parts and summarizes, any other epoch
-        runs the collection alone (`collect_passes`, static episode flags), so its evaluation episodes are not
-        run. Both branches split the same keys, so the collection does not depend on the branch taken.
+        rollout of both parts, no `cond`. With eval_every > 1 a
+        `lax.cond` on `is_eval_epoch` is around the rollout: an evaluation epoch runs both parts and summarizes,
+        any other epoch runs the collection alone (`collect_passes`, static episode flags), so its evaluation
+        episodes are not run. Both branches split the same keys, so the collection does not depend on the branch taken.
         epoch_idx must stay unbatched under vmap, so that the `cond` stays a real branch.
         """
         key, k_collect, k_eval = jax.random.split(state.key, 3)
@@ -188,11 +188,8 @@ class Trainer:
             pending, results = self.passes(*a)
             return pending, summarize({k: results[k] for k in ("adapt_return", "explore_return")})
 
-        if self.collect_passes is None:  # eval_every == 1: no cond around the rollout, one episode body
-            pending, results = self.passes(*args)
-            returns = {k: results[k] for k in ("adapt_return", "explore_return")}
-            no_summary = zeros()
-            ev = jax.lax.cond(is_eval_epoch(epoch_idx, self.cfg), summarize, lambda r: no_summary, returns)
+        if self.collect_passes is None:  # eval_every == 1: every epoch evaluates, one episode body
+            pending, ev = evaluate_and_collect(args)
         else:
             pending, ev = jax.lax.cond(is_eval_epoch(epoch_idx, self.cfg), evaluate_and_collect,
                                        lambda a: (self.collect_passes(*a)[0], zeros()), args)
