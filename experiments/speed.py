@@ -640,10 +640,10 @@ def run_trainer(args) -> int:
         f"- epoch s and rollout s time epoch 0: {timed_epoch_kind(cfg)}",
         f"- ceilings at {prec}: {n}^3 float32 matmul {big / 1e12:.1f} TFLOP/s; step shape "
         + "; ".join(shapes),
-        "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (the next epoch's "
-        "collection, beside this epoch's evaluation on an evaluation epoch: 2 x H sequential steps) and train s (write + gradient "
-        "steps): best of {r} runs of each phase, compiled apart; train steps/s: gradient steps of one seed per second (each step "
-        "updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
+        "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (the next "
+        "epoch's collection, beside this epoch's evaluation on an evaluation epoch: 2 x H sequential steps) and "
+        "train s (write + gradient steps): best of {r} runs of each phase, compiled apart; train steps/s: "
+        "gradient steps of one seed per second (each step updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
         "beside the run); projected run: init + compile + epochs x "
         "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(r=args.repeats),

@@ -172,11 +172,11 @@ class Trainer:
 
         Returns (state with the new pending collection, the evaluation summary: adapt_return, adapt_return_std
         and explore_return, zeros on a non-evaluation epoch). With eval_every == 1 every epoch evaluates: one
-        rollout of both parts, no `cond`. With eval_every > 1 a
-        `lax.cond` on `is_eval_epoch` is around the rollout: an evaluation epoch runs both parts and summarizes,
-        any other epoch runs the collection alone (`collect_passes`, static episode flags), so its evaluation
-        episodes are not run. Both branches split the same keys, so the collection does not depend on the branch taken.
-        epoch_idx must stay unbatched under vmap, so that the `cond` stays a real branch.
+        rollout of both parts, no `cond`. With eval_every > 1 a `lax.cond` on `is_eval_epoch` is around the
+        rollout: an evaluation epoch runs both parts and summarizes, any other epoch runs the collection alone
+        (`collect_passes`, static episode flags), so its evaluation episodes are not run. Both branches split
+        the same keys, so the collection does not depend on the branch taken. epoch_idx must stay unbatched
+        under vmap, so that the `cond` stays a real branch.
         """
         key, k_collect, k_eval = jax.random.split(state.key, 3)
         args = (state.params, state.train_tasks, state.test_tasks, k_collect, k_eval)
@@ -186,7 +186,7 @@ class Trainer:
 
         def evaluate_and_collect(a):
             pending, results = self.passes(*a)
-            return pending, summarize({k: results[k] for k in ("adapt_return", "explore_return")})
+            return pending, summarize(results)
 
         if self.collect_passes is None:  # eval_every == 1: every epoch evaluates, one episode body
             pending, ev = evaluate_and_collect(args)
