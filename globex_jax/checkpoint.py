@@ -10,6 +10,10 @@ Orbax writes a checkpoint into a temporary directory and renames it once complet
 saving leaves the previous checkpoint and a temporary directory that is never listed as a step (and is removed
 at the next save). The digest covers what orbax does not check: tensorstore reads a flipped data byte back
 without complaint.
+
+A save copies the state into host memory and returns; the digest and the write then run on one background
+thread while the next epoch runs (on the H100 a synchronous save of the cheetah-vel state took 3.1 s, 6.5% of a
+run). One save is in flight at a time: the next save, and every read, waits for it first.
 """
 
 from __future__ import annotations
@@ -18,6 +22,7 @@ import contextlib
 import hashlib
 import os
 import sys
+from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable
 
 import jax
@@ -96,30 +101,54 @@ class Checkpoints:
         self.dir = os.path.abspath(os.path.join(run_dir, CHECKPOINTS))
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep,
-            # Synchronous, so that a checkpoint is complete when save returns and the next epoch may
-            # donate the state's buffers.
+            # Orbax's own saves are synchronous: save() hands them to self._writer with a host copy of the
+            # state, so that the next epoch may donate the state's device buffers.
             enable_async_checkpointing=False,
             cleanup_tmp_directories=True,
             create=True,
         )
         handlers = dict(state=ocp.StandardCheckpointHandler(), meta=ocp.JsonCheckpointHandler())
         self._mgr = ocp.CheckpointManager(self.dir, options=options, item_handlers=handlers)
+        self._writer = ThreadPoolExecutor(max_workers=1, thread_name_prefix="checkpoint")
+        self._pending: Future | None = None
+
+    def wait(self) -> None:
+        """Block until the save in flight, if any, is complete; raise what it raised."""
+        if self._pending is not None:
+            try:
+                self._pending.result()
+            finally:
+                self._pending = None
 
     def epochs(self) -> list[int]:
-        """Epochs with a complete checkpoint, oldest first."""
+        """Epochs with a complete checkpoint, oldest first (after the save in flight)."""
+        self.wait()
         return sorted(self._mgr.all_steps())
 
     def path(self, epoch: int) -> str:
         return os.path.join(self.dir, str(epoch))
 
     def save(self, epoch: int, states: Any, info: dict) -> None:
-        """Checkpoint `states` after `epoch` (1-based) epochs; `info` needs `config`, `runs` and `wall_s`."""
-        meta = dict(info, epoch=epoch, digest=state_digest(states))
-        self._mgr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(states),
-                                                      meta=ocp.args.JsonSave(meta)))
+        """Checkpoint `states` after `epoch` (1-based) epochs; `info` needs `config`, `runs` and `wall_s`.
+
+        Returns once `states` is copied to host memory (the caller may then donate or delete its arrays); the
+        checkpoint is complete after the next `wait`, `save`, `epochs`, `meta`, `restore_latest` or `close`.
+        """
+        self.wait()
+        # Each array's own copy. On the CPU backend np.asarray would be a view of the device buffer, and while a
+        # view lives the next epoch cannot donate that buffer (its values stay as they were, so XLA copies).
+        host = jax.tree.map(lambda x: np.array(x, copy=True), states)
+
+        def write() -> None:
+            meta = dict(info, epoch=epoch, digest=state_digest(host))
+            self._mgr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
+                                                          meta=ocp.args.JsonSave(meta)))
+
+        self._pending = self._writer.submit(write)
 
     def meta(self, epoch: int) -> dict:
         """The JSON record saved with the checkpoint of `epoch`."""
+        self.wait()
         return self._mgr.restore(epoch, args=ocp.args.Composite(meta=ocp.args.JsonRestore())).meta
 
     def restore_latest(self, abstract: Callable[[], Any], expect: dict) -> tuple[Any, dict]:
@@ -158,4 +187,9 @@ class Checkpoints:
         return states, meta
 
     def close(self) -> None:
-        self._mgr.close()
+        """Finish the save in flight, then release the manager (raising what the save raised)."""
+        try:
+            self.wait()
+        finally:
+            self._writer.shutdown()
+            self._mgr.close()

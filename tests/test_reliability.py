@@ -172,7 +172,8 @@ def test_kill9_while_writing_a_checkpoint_resumes_from_the_previous_one(straight
     proc.communicate(timeout=60)
     assert proc.returncode == -signal.SIGKILL
     assert complete(out) == [2]  # the half-written one is not listed
-    assert max(r["epoch"] for r in rows(out)) == 4  # logged before the save began
+    # Epoch 4 was logged before its save began; epochs after it may have run while the save hung.
+    assert max(r["epoch"] for r in rows(out)) >= 4
     code, err = resume(out, capsys)
     assert code == 0 and f"from epoch 2 of {EPOCHS}" in err
     assert_same_run(out, straight)
@@ -263,6 +264,30 @@ def test_stored_arrays_unlike_the_config_s_are_refused_not_cast(straight):
     try:
         with pytest.raises(CheckpointError, match=r"holds env_steps as int32\[2\], this config builds float32\[2\]"):
             ckpt.restore_latest(lambda: other, record(exp))
+    finally:
+        ckpt.close()
+
+
+def test_a_save_keeps_its_own_copy_and_reports_a_failed_write(tmp_path):
+    """save() returns before the write; deleting the device arrays then (as a donating epoch does) changes
+    nothing in the checkpoint, and a write that fails raises at the next wait, not never."""
+    import jax.numpy as jnp
+
+    states = dict(w=jnp.arange(6.0).reshape(2, 3), n=jnp.array([3, 4], jnp.int32))
+    want = jax.device_get(jax.tree.map(jnp.copy, states))
+    abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), states)
+    ckpt = Checkpoints(str(tmp_path / "run"), 2)
+    try:
+        ckpt.save(1, states, dict(config={}, runs=[], wall_s=1.0))
+        for x in jax.tree.leaves(states):
+            x.delete()
+        got, meta = ckpt.restore_latest(lambda: abstract, dict(config={}, runs=[]))
+        assert meta["epoch"] == 1 and ckpt.epochs() == [1]
+        assert jax.tree.all(jax.tree.map(lambda a, b: np.array_equal(a, np.asarray(b)), want, got))
+        ckpt.save(2, got, dict(config={}, runs=[], wall_s=object()))  # not JSON: fails on the writer thread
+        with pytest.raises(TypeError, match="not JSON serializable"):
+            ckpt.wait()
+        assert ckpt.epochs() == [1]
     finally:
         ckpt.close()
 
