@@ -510,15 +510,16 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         return out, time.perf_counter() - t
 
     compile_s, epoch_s = float("nan"), float("nan")
+    # Epoch 0 is timed, fused and in phases: it evaluates with eval_every=1 (the paper's); with eval_every > 1
+    # it only collects (timed_epoch_kind).
+    ep0 = jax.device_put(np.int32(0))
     if fused:
         compile_s = exp.compile(states)
         _progress(f"fused epoch compiled in {compile_s:.1f} s")
-        # epoch 0 evaluates with eval_every=1 (the paper's); with eval_every > 1 it only collects
-        ep = jax.device_put(np.int32(0))
-        (states, _), _ = timed(exp._compiled, states, exp.hyper, ep)  # first execution: allocations
+        (states, _), _ = timed(exp._compiled, states, exp.hyper, ep0)  # first execution: allocations
         epoch_s = float("inf")
         for _ in range(repeats):
-            (states, _), dt = timed(exp._compiled, states, exp.hyper, ep)
+            (states, _), dt = timed(exp._compiled, states, exp.hyper, ep0)
             epoch_s = min(epoch_s, dt)
             _progress(f"fused epoch {dt:.3f} s")
 
@@ -531,7 +532,6 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         return c, time.perf_counter() - t
 
     nan = float("nan")
-    ep0 = jnp.int32(0)  # the epoch timed, as the fused epoch above
     programs = phase_programs(tr, placed, exp.hyper, ep0)
     compiled, compile_times = {}, {}
     for name in phases:

@@ -373,13 +373,9 @@ class Trainer:
 
     def epoch(self, state: TrainState, hyper: Hyper, epoch_idx: jax.Array):
         """One compiled epoch: write the pending collection, train, then one rollout that collects the next
-        epoch's rows and, when epoch_idx is an evaluation epoch, evaluates (`Trainer.rollout`).
-
-        With eval_every == 1 the evaluation episodes share one fixed-shape batch with the collection on every
-        epoch. With eval_every > 1 a `lax.cond` on `is_eval_epoch` chooses the rollout: with the evaluation
-        part, or the collection alone (the summary metrics are then zeros); the collection, and so the training
-        trajectory, is the same either way. After the last epoch the pending collection is never written (and
-        not counted in env_steps). epoch_idx is 0-based and must stay unbatched under vmap.
+        epoch's rows and, when epoch_idx is an evaluation epoch, evaluates (`Trainer.rollout` says how; the
+        training trajectory does not depend on eval_every). After the last epoch the pending collection is
+        never written (and not counted in env_steps). epoch_idx is 0-based and must stay unbatched under vmap.
         """
         cfg = self.cfg
         state = self.write(state)
