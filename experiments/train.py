@@ -1,8 +1,10 @@
 """Train GLOBEX or PEARL on a meta-task environment.
 
-    python -m experiments.train --env point-robot --algo globex --seeds 0 --epochs N --out runs/NAME \
-        [--preset paper|cpu|tiny] [--set field=value ...] [--sweep field=v1,v2 ...]
+    python -m experiments.train --env point-robot --algo globex --seeds 0 --out runs/NAME
+        [--preset paper|cpu|tiny] [--epochs N] [--set field=value ...] [--sweep field=v1,v2 ...]
     python -m experiments.train --resume runs/NAME
+    python -m experiments.train --config runs/NAME/config.json --out runs/AGAIN [--set ...]
+    python -m experiments.train --list-fields [--env ENV] [--algo ALGO]
 
 Seeds and sweep values run as one vmapped program. Writes config.json, checkpoints/, metrics.jsonl,
 metrics.csv, TensorBoard events, summary.json and PNG plots to --out. SIGINT or SIGTERM stops the run
@@ -18,7 +20,6 @@ import argparse
 import json
 import os
 import platform
-import shutil
 import signal
 import sys
 import time
@@ -32,23 +33,34 @@ DEFAULTS = dict(env="point-robot", algo="globex", preset="paper", seeds="0")
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from envs.registry import env_names
+    from globex_jax.config import ALGOS
+
     p = argparse.ArgumentParser(prog="python -m experiments.train", description=__doc__,
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", help=f"environment name (see envs/registry.py); default {DEFAULTS['env']}")
-    p.add_argument("--algo", help=f"globex or pearl; default {DEFAULTS['algo']}")
-    p.add_argument("--preset", help=f"one of {', '.join(PRESETS)}; default {DEFAULTS['preset']}")
-    p.add_argument("--seeds", help=f"comma-separated seeds, run as one vmapped program; default {DEFAULTS['seeds']}")
+    p.add_argument("--env", help=f"environment, one of: {', '.join(env_names())}; default {DEFAULTS['env']}")
+    p.add_argument("--algo", help=f"algorithm, one of: {', '.join(ALGOS)}; default {DEFAULTS['algo']}")
+    p.add_argument("--preset", help=f"preset, one of: {', '.join(PRESETS)}; default {DEFAULTS['preset']}")
+    p.add_argument("--seeds", help=f"comma-separated seeds in [0, 2**32), run as one vmapped program; default "
+                                   f"{DEFAULTS['seeds']}")
     p.add_argument("--epochs", type=str, default=None, help="number of epochs (overrides the preset)")
     p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
-                   help="override a config field (SPEC section 7 names); repeatable")
+                   help="override a config field (--list-fields names them); repeatable")
     p.add_argument("--sweep", dest="sweeps", action="append", default=[], metavar="FIELD=V1,V2",
                    help="vmap over values of a traced field, crossed with the seeds; repeatable")
+    p.add_argument("--config", dest="config_file", metavar="FILE", default=None,
+                   help="start from a run's saved config.json (its config, seeds and sweep); --set, --seeds and "
+                        "--sweep override it")
     p.add_argument("--overwrite", action="store_true", help="replace an existing run directory")
     p.add_argument("--resume", metavar="DIR", default=None,
                    help="continue the run in DIR from its latest checkpoint, with its saved config")
     p.add_argument("--stop-after", dest="stop_after", metavar="EPOCH", default=None,
                    help="checkpoint and stop after this epoch (for jobs with a time limit); --resume continues")
+    p.add_argument("--list-fields", dest="list_fields", action="store_true",
+                   help="print every config field (meaning, traced or static, each preset's value) and exit")
+    p.add_argument("--print-config", dest="print_config", action="store_true",
+                   help="print the resolved config, seeds and sweep of the given flags and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no results table")
     p.add_argument("--compile-cache", dest="compile_cache", metavar="DIR", default=None,
                    help="JAX's persistent compilation cache, so that a rerun or a resume of the same program "
@@ -86,7 +98,12 @@ def parse_overrides(sets: list[str], epochs: str | None) -> dict:
         k = k.strip()
         if k in ("env", "algo"):
             raise ConfigError(f"--set: use --{k} to choose the {k}")
-        out[k] = coerce_value(k, v.strip())
+        if not v.strip():
+            raise ConfigError(f"--set: {k} needs a value, got {item!r}")
+        value = coerce_value(k, v.strip())
+        if k in out and out[k] != value:
+            raise ConfigError(f"--set: {k} is given twice, as {out[k]!r} and {value!r}")
+        out[k] = value
     if epochs is not None:
         out["epochs"] = coerce_value("epochs", epochs)
     return out
@@ -106,7 +123,8 @@ def parse_stop_after(text: str | None) -> int | None:
 
 def versions() -> dict:
     vs = {"python": platform.python_version()}
-    for pkg in ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "orbax-checkpoint", "mujoco", "mujoco-mjx", "brax"):
+    for pkg in ("jax", "jaxlib", "flax", "optax", "distrax", "chex", "orbax-checkpoint", "mujoco", "mujoco-core",
+                "mujoco-mjx", "brax"):
         try:
             vs[pkg] = metadata.version(pkg)
         except metadata.PackageNotFoundError:
@@ -114,22 +132,36 @@ def versions() -> dict:
     return vs
 
 
-def prepare_out_dir(out: str, overwrite: bool) -> None:
-    if os.path.exists(out) and os.listdir(out):
-        if not overwrite:
-            raise ConfigError(f"out: {out} already exists; pass --resume {out} to continue it or --overwrite "
-                              "to replace it")
-        shutil.rmtree(out)
-    os.makedirs(out, exist_ok=True)
+def git_record() -> dict:
+    """The checkout's commit and whether tracked files differ from it; nulls outside a git checkout."""
+    import subprocess
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+
+    def git(*cmd: str) -> str | None:
+        try:
+            proc = subprocess.run(["git", "-C", root, *cmd], capture_output=True, text=True, timeout=20)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return proc.stdout if proc.returncode == 0 else None
+
+    commit = git("rev-parse", "HEAD")
+    status = git("status", "--porcelain", "--untracked-files=no")
+    return dict(commit=commit.strip() if commit else None, dirty=bool(status.strip()) if status is not None else None)
 
 
 def load_run(run_dir: str):
     """The saved config, preset and runs of `run_dir`, for --resume."""
-    from globex_jax.run import RunSpec
-
-    path = os.path.join(run_dir, "config.json")
     if not os.path.isdir(run_dir):
         raise ConfigError(f"resume: {run_dir} is not a directory")
+    return load_saved_config(os.path.join(run_dir, "config.json"), "resume",
+                             "--resume needs a run directory written by this program")
+
+
+def load_saved_config(path: str, flag: str, missing_hint: str):
+    """(config, preset, runs) of a config.json written by this program; ConfigError naming `flag` if unusable."""
+    from globex_jax.run import RunSpec
+
     try:
         with open(path) as f:
             saved = json.load(f)
@@ -138,13 +170,15 @@ def load_run(run_dir: str):
                  for r in saved["runs"]]
         preset = saved["preset"]
     except FileNotFoundError:
-        raise ConfigError(f"resume: {path} not found; --resume needs a run directory written by this program") from None
+        raise ConfigError(f"{flag}: {path} not found; {missing_hint}") from None
+    except IsADirectoryError:
+        raise ConfigError(f"{flag}: {path} is a directory; {missing_hint}") from None
     except json.JSONDecodeError as e:
-        raise ConfigError(f"resume: {path} is not valid JSON ({e})") from None
-    except ConfigError:
-        raise
-    except (KeyError, TypeError, ValueError) as e:
-        raise ConfigError(f"resume: {path} is damaged ({type(e).__name__}: {e})") from None
+        raise ConfigError(f"{flag}: {path} is not valid JSON ({e})") from None
+    except ConfigError as e:
+        raise ConfigError(f"{flag}: {path}: {e}") from None
+    except (KeyError, TypeError, ValueError, AttributeError) as e:
+        raise ConfigError(f"{flag}: {path} is damaged ({type(e).__name__}: {e})") from None
     return cfg, preset, specs
 
 
@@ -210,6 +244,13 @@ class StopSignal:
         self._restore()
 
 
+def progress_returns(returns: list[float]) -> str:
+    """The progress bar's adapt_return: the value of one run; the mean and [min, max] of several."""
+    if len(returns) == 1:
+        return f"{returns[0]:.2f}"
+    return f"mean {sum(returns) / len(returns):.2f} [{min(returns):.2f}, {max(returns):.2f}]"
+
+
 def results_table(summary: dict) -> str:
     swept = summary["swept_fields"]
     head = ["seed"] + swept + ["final adapt_return", "last-10 mean", "env steps", "epochs"]
@@ -225,6 +266,8 @@ def results_table(summary: dict) -> str:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.list_fields:
+            return list_fields(args)
         configure_compile_cache(args)
         return train(args, argv if argv is not None else sys.argv[1:])
     except ConfigError as e:
@@ -233,6 +276,24 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:  # outside the epoch loop (compiling, plotting): the checkpoints are complete
         print("interrupted", file=sys.stderr)
         return 128 + signal.SIGINT
+    except Exception as e:  # noqa: BLE001 - only the device running out of memory is turned into a line
+        if "RESOURCE_EXHAUSTED" not in str(e):
+            raise
+        first = str(e).strip().splitlines()[0][:300]
+        print(f"error: memory: the device ran out of memory ({first}); shrink the schedule, the task counts or "
+              "the number of runs", file=sys.stderr)
+        return 2
+
+
+def list_fields(args) -> int:
+    from globex_jax.config import ALGOS, field_table
+
+    env = _make_env(args.env or DEFAULTS["env"])
+    algo = args.algo or DEFAULTS["algo"]
+    if algo not in ALGOS:
+        raise ConfigError(f"algo: unknown algorithm {algo!r}; allowed: {', '.join(ALGOS)}")
+    print(field_table(env.name, algo, env.episode_length))
+    return 0
 
 
 def _make_env(name: str):
@@ -244,50 +305,113 @@ def _make_env(name: str):
         raise ConfigError(str(e)) from None
 
 
+def _saved_sweep(specs) -> dict[str, list[float]]:
+    """The sweep of saved runs, each field's values in the order the runs hold them."""
+    return {k: list(dict.fromkeys(dict(s.swept)[k] for s in specs)) for k, _ in specs[0].swept}
+
+
+def check_sweep(cfg: Config, overrides: dict, sweep: dict) -> None:
+    """Refuse sweeps that would silently do nothing; warn of --set fields the algorithm never reads."""
+    from globex_jax.config import UNUSED_BY_ALGO
+
+    both = [k for k in sweep if k in overrides]
+    if both:
+        raise ConfigError(f"sweep: {both[0]} is given by both --set and --sweep; pass one")
+    unused = UNUSED_BY_ALGO.get(cfg.algo, ())
+    for k in sweep:
+        if k in unused:
+            raise ConfigError(f"sweep: --algo {cfg.algo} does not use {k}, so its runs would be identical")
+    for k in overrides:
+        if k in unused:
+            print(f"warning: --algo {cfg.algo} does not use {k}; --set {k} has no effect", file=sys.stderr)
+
+
 def setup(args):
     """Everything from the flags (or the saved run) to a validated Experiment; writes nothing."""
     from globex_jax.run import Experiment, make_specs, parse_seeds, parse_sweep
 
+    seeds_text = DEFAULTS["seeds"] if args.seeds is None else args.seeds
     if args.resume is not None:
+        if args.config_file is not None:
+            raise ConfigError("config: --resume continues a run with its own config; drop --config")
         out = args.resume
         cfg, preset, specs = load_run(out)
         refuse_conflicts(args, out, cfg, preset, specs)
         env = _make_env(cfg.env)
     else:
-        if args.out is None:
+        if args.out is None and not args.print_config:
             raise ConfigError("out: --out DIR is required")
-        out, preset = args.out, args.preset or DEFAULTS["preset"]
-        env = _make_env(args.env or DEFAULTS["env"])
+        out = args.out
         overrides = parse_overrides(args.sets, args.epochs)
-        cfg = make_config(env.name, args.algo or DEFAULTS["algo"], preset, overrides,
-                          episode_length=env.episode_length)
-        specs = make_specs(parse_seeds(args.seeds or DEFAULTS["seeds"]), parse_sweep(args.sweeps))
+        sweep = parse_sweep(args.sweeps)
+        if args.config_file is not None:
+            for flag in ("env", "algo", "preset"):
+                if getattr(args, flag) is not None:
+                    raise ConfigError(f"config: --{flag} cannot be combined with --config, whose file gives it")
+            cfg, preset, saved = load_saved_config(args.config_file, "config",
+                                                   "--config needs a config.json written by this program")
+            env = _make_env(cfg.env)
+            cfg = cfg.replace(**overrides)
+            if args.seeds is None and not args.sweeps:
+                specs = saved
+            else:
+                seeds = (parse_seeds(seeds_text) if args.seeds is not None
+                         else list(dict.fromkeys(s.seed for s in saved)))
+                specs = make_specs(seeds, sweep or _saved_sweep(saved))
+            sweep = _saved_sweep(specs)
+        else:
+            preset = args.preset or DEFAULTS["preset"]
+            env = _make_env(args.env or DEFAULTS["env"])
+            cfg = make_config(env.name, args.algo or DEFAULTS["algo"], preset, overrides,
+                              episode_length=env.episode_length)
+            specs = make_specs(parse_seeds(seeds_text), sweep)
+        check_sweep(cfg, overrides, sweep)
     return Experiment(cfg, specs, env), out, preset  # the Experiment validates before anything compiles
 
 
-def train(args, argv) -> int:
-    exp, out, preset = setup(args)
-    stop_after = parse_stop_after(args.stop_after)
-    cfg, specs = exp.cfg, exp.specs
-    swept = [k for k, _ in specs[0].swept]
-    record = dict(config=cfg.to_dict(), runs=[s.as_dict() for s in specs])
-
+def run_record(exp, preset: str, argv) -> dict:
+    """config.json: the config, runs, seeds and sweep, and what it ran with (command, versions, git, device)."""
     import jax
+
+    specs = exp.specs
+    return dict(config=exp.cfg.to_dict(), runs=[s.as_dict() for s in specs], preset=preset,
+                seeds=list(dict.fromkeys(s.seed for s in specs)), sweep=_saved_sweep(specs),
+                command=["python", "-m", "experiments.train", *argv], versions=versions(), git=git_record(),
+                device=str(jax.devices()[0].device_kind))
+
+
+def train(args, argv) -> int:
+    from globex_jax.rundir import RunDirLock, check_writable, contents
+
+    exp, out, preset = setup(args)
+    cfg, specs = exp.cfg, exp.specs
+    stop_after = parse_stop_after(args.stop_after)
+    if stop_after is not None and stop_after > cfg.epochs:
+        raise ConfigError(f"stop-after: epoch {stop_after} is beyond the run's {cfg.epochs} epochs")
+    if args.print_config:
+        print(json.dumps(run_record(exp, preset, argv), indent=2))
+        return 0
+    fresh = args.resume is None
+    if fresh:
+        check_writable(out)
+        if contents(out) and not args.overwrite:
+            raise ConfigError(f"out: {out} already exists; pass --resume {out} to continue it or --overwrite "
+                              "to replace it")
+    exp.check_memory()  # traced from the state's shapes: nothing is compiled or written yet
+    record = dict(config=cfg.to_dict(), runs=[s.as_dict() for s in specs])
 
     from globex_jax.checkpoint import Checkpoints
 
-    if args.resume is None:
-        prepare_out_dir(out, args.overwrite)
-        with open(os.path.join(out, "config.json"), "w") as f:
-            json.dump(dict(record, preset=preset, seeds=list(dict.fromkeys(s.seed for s in specs)),
-                           sweep={k: sorted({dict(s.swept)[k] for s in specs}) for k in swept},
-                           command=["python", "-m", "experiments.train", *argv], versions=versions(),
-                           device=str(jax.devices()[0].device_kind)), f, indent=2)
-    ckpt = Checkpoints(out, cfg.max_to_keep)
-    try:
-        return run_epochs(args, exp, out, preset, ckpt, record, stop_after)
-    finally:
-        ckpt.close()
+    with RunDirLock(out).acquire(create=fresh) as lock:
+        if fresh:
+            lock.clear_contents()  # --overwrite, or nothing there but a lock
+            with open(os.path.join(out, "config.json"), "w") as f:
+                json.dump(run_record(exp, preset, argv), f, indent=2)
+        ckpt = Checkpoints(out, cfg.max_to_keep)
+        try:
+            return run_epochs(args, exp, out, preset, ckpt, record, stop_after)
+        finally:
+            ckpt.close()
 
 
 def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after: int | None) -> int:
@@ -301,6 +425,11 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
 
     cfg = exp.cfg
     t_start = time.perf_counter()
+
+    def note(text: str) -> None:  # explains the silent first minute (init, then the compile)
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
+
     if args.resume is not None:
         states, meta = ckpt.restore_latest(exp.abstract_state, record)
         start, wall_before = meta["epoch"], meta["wall_s"]
@@ -311,15 +440,24 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         purge_step = int(np.max(jax.device_get(states.env_steps))) + 1
         print(f"resumed {out} from epoch {start} of {cfg.epochs} ({ckpt.path(start)})", file=sys.stderr)
     else:
+        note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
+             "collection")
         states, start, wall_before, rows_all, purge_step = exp.init_state(), 0, 0.0, [], None
     jax.block_until_ready(states)
     init_s = time.perf_counter() - t_start
-    compile_s = exp.compile(states) if start < cfg.epochs else 0.0
-    log = MetricsLog(out, purge_step)
+    compile_s = 0.0
+    if start < cfg.epochs:
+        note(f"init took {init_s:.1f} s; compiling the epoch (read back from the compilation cache when this "
+             "program ran before)")
+        compile_s = exp.compile(states)
+        note(f"compiled in {compile_s:.1f} s")
+    log = MetricsLog(out, [k for k, _ in exp.specs[0].swept], purge_step)
     bar = tqdm(total=cfg.epochs, initial=start, desc=f"{cfg.algo}/{cfg.env}", disable=args.quiet,
                bar_format="{desc}: epoch {n_fmt}/{total_fmt} |{bar:20}| [{elapsed}, ETA {remaining}{postfix}]")
     resume_hint = f"resume with: python -m experiments.train --resume {out}"
     epoch_times: list[float] = []
+    n_runs = len(exp.specs)
+    latest = progress_returns([r["adapt_return"] for r in rows_all[-n_runs:]]) if rows_all else "-"
     t_loop = time.perf_counter()
     done = start
     try:
@@ -337,8 +475,9 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
                 stopping = stop.signum is not None or done == stop_after
                 if done % cfg.checkpoint_every == 0 or done == cfg.epochs or stopping:
                     ckpt.save(done, states, dict(record, wall_s=wall_s))
-                latest = rows_all[-1]["adapt_return"] if rows_all else float("nan")
-                bar.set_postfix_str(f"env steps {int(metrics['env_steps'][0])}, adapt_return {latest:.2f}",
+                if rows:
+                    latest = progress_returns([r["adapt_return"] for r in rows])
+                bar.set_postfix_str(f"env steps {int(metrics['env_steps'][0])}, adapt_return {latest}",
                                     refresh=False)
                 bar.update(1)
                 if stopping:

@@ -130,7 +130,7 @@ class Config:
         known = {f.name: f for f in dataclasses.fields(cls)}
         unknown = sorted(set(d) - set(known))
         if unknown:
-            raise ConfigError(f"unknown config field(s): {', '.join(unknown)}")
+            raise ConfigError(f"unknown config field(s): {', '.join(unknown)}; {LIST_FIELDS_HINT}")
         kw = {k: tuple(v) if isinstance(v, list) else v for k, v in d.items()}
         return cls(**kw)
 
@@ -287,17 +287,18 @@ def make_config(
             kw.update(num_train_tasks=2, num_test_tasks=2)
         kw.update(_tiny_steps(episode_length or 20))
     kw.update(overrides or {})
-    try:
-        return Config(env=env, algo=algo, **kw)
-    except TypeError as e:  # an unknown field name
-        raise ConfigError(str(e)) from None
+    known = {f.name for f in dataclasses.fields(Config)}
+    unknown = sorted(set(kw) - known)
+    if unknown:
+        raise ConfigError(f"unknown config field(s): {', '.join(unknown)}; {LIST_FIELDS_HINT}")
+    return Config(env=env, algo=algo, **kw)
 
 
 def coerce_value(field: str, text: str) -> Any:
     """Parse a command-line value for `field` by that field's declared type."""
     fields = {f.name: f for f in dataclasses.fields(Config)}
     if field not in fields:
-        raise ConfigError(f"unknown config field {field!r}; see SPEC section 7 for the names")
+        raise ConfigError(f"unknown config field {field!r}; {LIST_FIELDS_HINT}")
     default = getattr(Config(), field)
     t = fields[field].type
     try:
@@ -381,6 +382,9 @@ def validate(cfg: Config, env: Any) -> None:
             f"(initial_steps or prior_steps, in whole episodes of {H} steps)")
     p, q, i = (slots(x, H) for x in (cfg.prior_steps, cfg.posterior_steps, cfg.initial_steps))
     rl_rows = i * H + cfg.epochs * cfg.tasks_per_epoch * (p + q) * H
+    if rl_rows >= 2**31:  # buffer rows are indexed with int32
+        bad("epochs", f"the schedule gives a task's RL buffer up to {rl_rows} rows, more than int32 indices "
+            "reach; shorten it (epochs, tasks_per_epoch, prior_steps, posterior_steps)")
     if cfg.batch_size > rl_rows:
         bad("batch_size", f"{cfg.batch_size} is larger than the {rl_rows} rows a task's RL buffer can hold")
     if cfg.mi_negatives == "other_tasks" and cfg.meta_batch < 2:
@@ -401,3 +405,89 @@ def use_next_obs(cfg: Config, env: Any) -> bool:
     if cfg.use_next_obs_in_context is None:
         return bool(env.use_next_obs_in_context)
     return cfg.use_next_obs_in_context
+
+
+# ---------------------------------------------------------------------------
+# Field documentation: `python -m experiments.train --list-fields` prints it with each preset's default.
+# ---------------------------------------------------------------------------
+
+FIELD_DOCS: dict[str, str] = {
+    "env": "the meta-task environment (--env)",
+    "algo": "the algorithm (--algo): globex or pearl",
+    "latent_dim": "L, the size of z_g and of z_l",
+    "batch_size": "RL rows per task per gradient step",
+    "context_batch": "context rows per task per gradient step (N of the product of Gaussians), and the rows a "
+                     "posterior episode's z_g is inferred from",
+    "meta_batch": "training tasks per gradient step, drawn with replacement",
+    "num_train_tasks": "training tasks, sampled once per seed",
+    "num_test_tasks": "held-out test tasks, sampled once per seed with their own key",
+    "initial_steps": "steps collected per training task before training, z_g from the prior",
+    "tasks_per_epoch": "training tasks drawn (with replacement) for each epoch's collection",
+    "prior_steps": "steps per draw with z_g from the prior (into both buffers)",
+    "posterior_steps": "steps per draw with z_g from the posterior of that draw's prior data (RL buffer only)",
+    "grad_steps_per_epoch": "fused gradient steps per epoch",
+    "epochs": "epochs of collection, training and evaluation",
+    "encoder_hidden": "hidden widths of the global and local encoders, e.g. 200,200,200",
+    "decoder_hidden": "hidden widths of the transition decoder",
+    "rl_hidden": "hidden widths of the policy, Q1, Q2 and V",
+    "club_hidden": "hidden width of the vCLUB network g",
+    "beta_g": "weight of KL_g in the encoder loss (PEARL: its KL weight)",
+    "beta_l": "weight of KL_l (divided by context_batch, as in the authors' code)",
+    "c_trans": "weight of the transition loss (Eq. 1)",
+    "c_mi": "weight of the vCLUB bound on I(z_g; z_l) (Eq. 3)",
+    "reward_scale": "scale of the reward in the Q target and the decoder's target; SAC's inverse temperature",
+    "gamma": "discount factor",
+    "tau": "Polyak rate of the target V",
+    "lr_encoder": "Adam learning rate of the encoders and the decoder",
+    "lr_q": "Adam learning rate of Q1 and Q2",
+    "lr_v": "Adam learning rate of V",
+    "lr_policy": "Adam learning rate of the policy",
+    "lr_mi": "Adam learning rate of the vCLUB network g (Eq. 4)",
+    "exploration_episodes": "exploration episodes per test task before the adaptation episode",
+    "use_next_obs_in_context": "include s' in the context tuple; unset: the environment's default",
+    "local_prior": "prior of KL_l: previous (q_l(.|c_{t-1})) or normal (N(0, I), Fig. 9)",
+    "local_init": "z_l at an episode's start: encoder_zero (q_l(.|0)) or normal (N(0, I))",
+    "mi_negatives": "vCLUB negatives: all_pairs or other_tasks (same-task pairs excluded)",
+    "first_posterior_from_prior": "the first posterior episode of a draw samples z_g from the prior",
+    "sample_global_embedding": "pi, Q and V see a z_g sample (true) or its [mean, var] (false, Fig. 10)",
+    "sample_local_embedding": "pi, Q and V see a z_l sample (true) or its [mean, var] (false, Fig. 10)",
+    "eval_every": "evaluate every this many epochs, and after the last",
+    "checkpoint_every": "checkpoint every this many epochs, and after the last",
+    "max_to_keep": "checkpoints kept in the run directory",
+    "matmul_precision": "float32 matmul precision: highest (full float32, the default), high (TF32 on GPUs) or "
+                        "default",
+    "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
+    "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
+}
+
+# Fields that an algorithm's program never reads: sweeping one gives identical runs, setting one does nothing.
+UNUSED_BY_ALGO: dict[str, tuple[str, ...]] = {
+    "globex": (),
+    "pearl": ("beta_l", "c_trans", "c_mi", "lr_mi", "decoder_hidden", "club_hidden", "local_prior", "local_init",
+              "mi_negatives", "sample_local_embedding"),
+}
+
+LIST_FIELDS_HINT = "see python -m experiments.train --list-fields"
+
+
+def field_table(env: str, algo: str, episode_length: int) -> str:
+    """A markdown table of every config field: meaning, kind (traced or static) and each preset's value."""
+    presets = {p: make_config(env, algo, p, episode_length=episode_length) for p in PRESETS}
+    lines = [f"Config fields for --env {env} --algo {algo} (traced fields can be swept with --sweep; static "
+             "fields shape the compiled program)", "",
+             "| field | kind | " + " | ".join(presets) + " | meaning |",
+             "|---|---|" + "---|" * len(presets) + "---|"]
+
+    def show(v: Any) -> str:
+        if isinstance(v, tuple):
+            return ",".join(str(x) for x in v)
+        return "unset" if v is None else str(v).lower() if isinstance(v, bool) else f"{v:g}" if isinstance(
+            v, float) else str(v)
+
+    for f in dataclasses.fields(Config):
+        kind = "traced" if f.name in TRACED_FIELDS else "static"
+        if f.name in UNUSED_BY_ALGO.get(algo, ()):
+            kind += f", unused by {algo}"
+        cells = [show(getattr(c, f.name)) for c in presets.values()]
+        lines.append(f"| {f.name} | {kind} | " + " | ".join(cells) + f" | {FIELD_DOCS[f.name]} |")
+    return "\n".join(lines)

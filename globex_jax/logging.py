@@ -11,19 +11,33 @@ from globex_jax.config import ConfigError
 
 
 class MetricsLog:
-    """Appends one row per evaluated epoch per run to metrics.jsonl and metrics.csv, and to TensorBoard."""
+    """Appends one row per evaluated epoch per run to metrics.jsonl and metrics.csv, and to TensorBoard.
 
-    def __init__(self, out_dir: str, purge_step: int | None = None):
-        """purge_step: on resume, the first env step whose old TensorBoard events TensorBoard must discard."""
+    TensorBoard gets one event directory per run, tb/<run> (`run_name`: the seed and the swept values), with
+    one scalar per metric tagged by its name (`adapt_return`, `loss/q`, ...) at step = env steps, so that
+    TensorBoard draws each metric as one curve per run.
+    """
+
+    def __init__(self, out_dir: str, swept: list[str], purge_step: int | None = None):
+        """swept: the swept fields' names; purge_step: on resume, the first env step whose old TensorBoard
+        events TensorBoard must discard."""
         self.out_dir = out_dir
+        self.swept = list(swept)
+        self.purge_step = purge_step
         self.jsonl = open(os.path.join(out_dir, "metrics.jsonl"), "a")
         self.csv_path = os.path.join(out_dir, "metrics.csv")
         self._csv = None
         self._writer = None
         self._fields: list[str] | None = None
-        from tensorboardX import SummaryWriter
+        self._tb: dict = {}
 
-        self.tb = SummaryWriter(os.path.join(out_dir, "tb"), purge_step=purge_step)
+    def _board(self, row: dict):
+        name = run_name(row, self.swept)
+        if name not in self._tb:
+            from tensorboardX import SummaryWriter
+
+            self._tb[name] = SummaryWriter(os.path.join(self.out_dir, "tb", name), purge_step=self.purge_step)
+        return self._tb[name]
 
     def write(self, rows: list[dict]) -> None:
         for row in rows:
@@ -36,19 +50,27 @@ class MetricsLog:
                 if new:
                     self._writer.writeheader()
             self._writer.writerow(row)
-            tag = "/".join(f"{k}={v}" for k, v in row.items() if k not in _METRIC_KEYS and k != "epoch")
+            board = self._board(row)
             for k, v in row.items():
                 if k in _METRIC_KEYS:
-                    self.tb.add_scalar(f"{tag}/{k}", v, row["env_steps"])
+                    board.add_scalar(k, v, row["env_steps"])
         self.jsonl.flush()
         if self._csv is not None:
             self._csv.flush()
+        for board in self._tb.values():
+            board.flush()
 
     def close(self) -> None:
         self.jsonl.close()
         if self._csv is not None:
             self._csv.close()
-        self.tb.close()
+        for board in self._tb.values():
+            board.close()
+
+
+def run_name(row: dict, swept: list[str]) -> str:
+    """A run's directory name under tb/: seed_0, or seed_0-c_mi_0.05 with swept values."""
+    return "-".join([f"seed_{row['seed']}"] + [f"{k}_{row[k]:g}" for k in swept])
 
 
 def keep_rows_through(out_dir: str, epoch: int) -> list[dict]:
@@ -84,6 +106,6 @@ def _replace(path: str, text: str) -> None:
 
 
 _METRIC_KEYS = {
-    "adapt_return", "adapt_return_std", "explore_return", "grad_steps", "evictions",
+    "adapt_return", "adapt_return_std", "explore_return", "grad_steps", "evictions", "wall_s",
     "loss/q", "loss/v", "loss/policy", "loss/transition", "loss/kl_g", "loss/kl_l", "loss/mi", "loss/club",
 }

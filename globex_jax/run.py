@@ -10,6 +10,7 @@ from __future__ import annotations
 import dataclasses
 import itertools
 import math
+import os
 import time
 from typing import Any, Callable
 
@@ -47,8 +48,9 @@ def parse_seeds(text: str) -> list[int]:
         seeds = [int(s) for s in text.split(",")]
     except ValueError:
         raise ConfigError(f"seeds: expected a comma-separated list of integers, got {text!r}") from None
-    if not seeds or any(s < 0 for s in seeds):
-        raise ConfigError(f"seeds: expected non-negative integers, got {text!r}")
+    if not seeds or any(not 0 <= s < 2**32 for s in seeds):
+        # jax.random.PRNGKey keeps 32 bits of a seed: 2**32 would silently give seed 0's run.
+        raise ConfigError(f"seeds: expected integers in [0, 2**32), got {text!r}")
     if len(set(seeds)) != len(seeds):
         raise ConfigError(f"seeds: repeated seed in {text!r}")
     return seeds
@@ -74,6 +76,8 @@ def parse_sweep(items: list[str]) -> dict[str, list[float]]:
             raise ConfigError(f"sweep: {field} needs comma-separated numbers, got {vals!r}") from None
         if not values or any(not math.isfinite(v) for v in values):
             raise ConfigError(f"sweep: {field} needs finite numbers, got {vals!r}")
+        if len(set(values)) != len(values):
+            raise ConfigError(f"sweep: {field} repeats a value in {vals!r} (the runs would be identical)")
         sweep[field] = values
     return sweep
 
@@ -82,6 +86,22 @@ def make_specs(seeds: list[int], sweep: dict[str, list[float]]) -> list[RunSpec]
     fields = list(sweep)
     combos = list(itertools.product(*(sweep[f] for f in fields))) if fields else [()]
     return [RunSpec(seed, tuple(zip(fields, combo))) for combo in combos for seed in seeds]
+
+
+def available_host_memory() -> int:
+    """Bytes of host memory available now (MemAvailable), or the total where /proc/meminfo is absent."""
+    try:
+        with open("/proc/meminfo") as f:
+            for line in f:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def _gib(n: int) -> str:
+    return f"{n / 2**30:.3g}"
 
 
 def _placed(tree):
@@ -134,6 +154,44 @@ class Experiment:
     def abstract_state(self) -> TrainState:
         """init_state's shapes, dtypes and placement, traced but not run: the target a checkpoint restores into."""
         return _placed(jax.eval_shape(self._init, *self._init_args()))
+
+    def state_bytes(self) -> int:
+        """The stacked TrainState's size, from its shapes (traced, not run)."""
+        import warnings
+
+        with warnings.catch_warnings():  # a schedule too large to run warns of int64 indices; the check says more
+            warnings.simplefilter("ignore")
+            shapes = jax.eval_shape(self._init, *self._init_args())
+        return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes))
+
+    def check_memory(self) -> int:
+        """Refuse a run whose state cannot fit, before anything compiles; returns the state's bytes.
+
+        The state lives on the device, and each checkpoint copies it into host memory. On a GPU the device's
+        limit is its allocator's `bytes_limit`; on the CPU the device is host memory, which then holds both.
+        """
+        need = self.state_bytes()
+        device = jax.devices()[0]
+        host = available_host_memory()
+        n = len(self.specs)
+        what = f"{n} run{'s' * (n > 1)} of this config"
+        if device.platform == "cpu":
+            if 2 * need > host:
+                raise ConfigError(
+                    f"memory: the training state of {what} takes about {_gib(need)} GiB, twice that with a "
+                    f"checkpoint's host copy, and {_gib(host)} GiB of memory is available; shrink the schedule "
+                    "(epochs, steps), the task counts or the number of runs")
+        else:
+            limit = (device.memory_stats() or {}).get("bytes_limit")
+            if limit is not None and need > limit:
+                raise ConfigError(
+                    f"memory: the training state of {what} takes about {_gib(need)} GiB and {device.device_kind} "
+                    f"can hold {_gib(limit)} GiB; shrink the schedule (epochs, steps), the task counts or the "
+                    "number of runs")
+            if need > host:
+                raise ConfigError(f"memory: a checkpoint of {what} needs about {_gib(need)} GiB of host memory "
+                                  f"and {_gib(host)} GiB is available")
+        return need
 
     def compile(self, states: TrainState) -> float:
         """Compile the epoch once, ahead of time. Returns the compile seconds."""

@@ -86,6 +86,28 @@ BAD = [
     (["--seeds", "-1"], "seeds"),
     (["--epochs", "0"], "epochs"),
     (["--compile-cache", "somewhere", "--no-compile-cache"], "compile-cache"),
+    # jax.random.PRNGKey keeps 32 bits: 2**32 would silently be seed 0's run.
+    (["--seeds", str(2**32)], "seeds"),
+    (["--seeds", ""], "seeds"),
+    (["--seeds", "0,0"], "seeds"),
+    (["--sweep", "c_mi=0,0.1", "--set", "c_mi=0.2"], "c_mi"),
+    (["--sweep", "c_mi=0.1,0.1"], "c_mi"),
+    (["--algo", "pearl", "--sweep", "c_mi=0,0.1"], "c_mi"),
+    (["--algo", "pearl", "--sweep", "lr_mi=1e-4,3e-4"], "lr_mi"),
+    (["--set", "c_mi=0.1", "--set", "c_mi=0.2"], "c_mi"),
+    (["--set", "c_mi="], "c_mi"),
+    (["--set", "rl_hidden=32,0"], "rl_hidden"),
+    (["--set", "beta_g=nan"], "beta_g"),
+    (["--set", "matmul_precision=fast"], "matmul_precision"),
+    (["--stop-after", "3"], "stop-after"),  # the tiny preset runs 2 epochs
+    (["--stop-after", "x"], "stop-after"),
+    (["--epochs", "2.5"], "epochs"),
+    # more rows per task than int32 indices reach
+    (["--epochs", "100000000"], "epochs"),
+    # buffers of about 0.5 TB: refused from the state's shapes, quoting the estimate
+    (["--epochs", "1000000", "--set", "num_train_tasks=100"], "memory"),
+    (["--config", "no-such-config.json"], "config"),
+    (["--env", "cheetah-vel", "--config", "no-such-config.json"], "config"),
 ]
 
 
