@@ -12,8 +12,8 @@ inside `lax.scan`), next to two references on the same robot:
 Compilation is excluded: every timed program is compiled ahead of time
 (`jit(...).lower(...).compile()`) and run once before the clock starts, so a
 timed call cannot recompile. brax's step returns a state of another type than
-its reset, so its carry is first put through one step outside the scan. The table is printed and appended to
-BENCHMARKS.md with the machine, library versions, command and git commit.
+its reset, so its carry is first put through one step outside the scan. The table is printed with the machine,
+library versions, command and git commit; `--out FILE` also appends it to FILE (nothing is written without it).
 
 `python -m experiments.speed trainer`: for an env and preset, and for each count
 in `--seeds` (that many seeds vmapped in one program, as `experiments.train`
@@ -33,6 +33,8 @@ step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]); env
 steps collected per second of rollout (its evaluation steps are not counted);
 peak device memory; and the projected full run (init + compile + epochs x
 epoch time).
+
+Every subcommand only prints unless `--out FILE` names a markdown file to append its table to.
 """
 
 from __future__ import annotations
@@ -60,7 +62,6 @@ MJX_ENVS = {
     "hopper-rand-params": "hopper",
     "walker-rand-params": "walker2d",
 }
-DEFAULT_OUT = "BENCHMARKS.md"
 
 
 class Program:
@@ -285,8 +286,11 @@ env steps of all batch members.
 """
 
 
-def _report(title: str, lines: list[str], rows: list[str], out: str) -> None:
-    """Append `## title`, its bullet lines and its table to `out` (created with BENCHMARKS_HEADER if new)."""
+def _report(title: str, lines: list[str], rows: list[str], out: str, echo: bool = True) -> None:
+    """Print `## title` and its bullet lines (the table's rows were printed as they came) unless `echo` is off,
+    and append the title, lines and table to `out` (created with BENCHMARKS_HEADER if new) if it is set."""
+    if echo:
+        print("\n".join(["", f"## {title}", "", *lines]), flush=True)
     if not out:
         return
     report = "\n".join([f"## {title}", "", *lines, "", *rows, ""])
@@ -836,7 +840,8 @@ def run_profile(args) -> int:
         f"- trace and optimised HLO in `{args.trace_dir}`",
     ]
     print("\n".join(lines + [""] + table + [""] + top), flush=True)
-    _report(f"profile: {datetime.date.today().isoformat()}, {machine()}", lines, table + [""] + top, args.out)
+    _report(f"profile: {datetime.date.today().isoformat()}, {machine()}", lines, table + [""] + top, args.out,
+            echo=False)
     return 0
 
 
@@ -856,7 +861,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     p.add_argument("--no-floor", action="store_true", help="skip the raw mjx.step floor")
     p.add_argument("--no-brax", action="store_true", help="skip brax's MJX environments")
-    p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
+    p.add_argument("--out", default="", metavar="FILE",
+                   help="markdown file to append the table to (default: print only)")
     p.set_defaults(func=run_envs)
 
     def run_flags(p, seeds_help):
@@ -876,7 +882,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="phases to compile and time apart (a subset of rollout,train)")
     p.add_argument("--no-fused", action="store_true",
                    help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
-    p.add_argument("--out", default=DEFAULT_OUT, help="markdown file the table is appended to ('' for none)")
+    p.add_argument("--out", default="", metavar="FILE",
+                   help="markdown file to append the table to (default: print only)")
     p.set_defaults(func=run_trainer)
 
     p = sub.add_parser("profile", help="where one phase's device time goes: kernels from the JAX profiler")
@@ -886,7 +893,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--runs", type=int, default=1, help="runs under the profiler")
     p.add_argument("--top", type=int, default=30, help="kernels listed")
     p.add_argument("--trace-dir", default="runs/profile", help="where the trace and the optimised HLO go")
-    p.add_argument("--out", default="", help="markdown file the tables are appended to ('' for none)")
+    p.add_argument("--out", default="", metavar="FILE",
+                   help="markdown file to append the tables to (default: print only)")
     p.set_defaults(func=run_profile)
     return parser
 

@@ -88,6 +88,27 @@ def test_bad_field_exits_2(capsys):
     assert "matmul_precision" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("tool", ["envs", "trainer", "profile"])
+def test_out_defaults_to_print_only(tool):
+    """No subcommand writes a file unless `--out FILE` asks for one (the tracked BENCHMARKS.md above all)."""
+    assert speed.build_parser().parse_args([tool]).out == ""
+    assert speed.build_parser().parse_args([tool, "--out", "x.md"]).out == "x.md"
+
+
+def test_report_prints_and_appends_only_when_asked(tmp_path, monkeypatch, capsys):
+    monkeypatch.chdir(tmp_path)
+    speed._report("trainer: today", ["- command: `x`"], ["| a |", "|---|", "| 1 |"], "")
+    printed = capsys.readouterr().out
+    assert "## trainer: today" in printed and "- command: `x`" in printed
+    assert list(tmp_path.iterdir()) == []
+    out = tmp_path / "bench.md"
+    speed._report("trainer: today", ["- command: `x`"], ["| a |", "|---|", "| 1 |"], str(out))
+    speed._report("trainer: again", ["- command: `y`"], ["| a |", "|---|", "| 2 |"], str(out))
+    text = out.read_text()
+    assert text.startswith(speed.BENCHMARKS_HEADER) and text.count("# Benchmarks") == 1
+    assert "## trainer: today" in text and "| 1 |" in text and "## trainer: again" in text and "| 2 |" in text
+
+
 def test_versions_line_records_xla_flags(monkeypatch):
     """A table taken with XLA flags (autotuning off, say) must say so next to its versions."""
     monkeypatch.delenv("XLA_FLAGS", raising=False)
