@@ -9,10 +9,10 @@
 #   bash scripts/gpu_suite.sh timed    # (the next call, on the same warm machine, so the cache is still there)
 #   bash scripts/gpu_suite.sh autotune # train phase alone at 1 seed, compile and speed, with XLA's GEMM autotuner on
 #                                      # (default) and off (--xla_gpu_autotune_level=0): is autotuning the ~50 s of
-#                                      # the first compile in a process (BENCHMARKS.md, fifth session)?
+#                                      # the first compile in a process (BENCHMARKS.md, section 5)?
 #   bash scripts/gpu_suite.sh trainer  # speed trainer on cheetah-vel: 1 seed fused (highest), 1 and 5 seeds
 #                                      # (high), 5 and 20 seeds train phase only (highest); about 14 min in all
-#                                      # (measured on an H100 in the fifth session: 1 seed fused + phases ~4 min,
+#                                      # (measured on an H100 at a98e17f: 1 seed fused + phases ~4 min,
 #                                      # each unfused seed count ~3 min), so one call can't hold it; run its
 #                                      # three steps as trainer1, trainer2 and trainer3, one call each
 #   bash scripts/gpu_suite.sh profile  # where the train phase's GPU time goes (cheetah-vel paper, 1 seed, G steps,
