@@ -297,10 +297,15 @@ def list_fields(args) -> int:
 
 
 def _make_env(name: str):
+    import contextlib
+
     from envs.registry import make_env
 
     try:
-        return make_env(name)
+        # mujoco.mjx prints its optional backends' import failures ("Failed to import warp") to stdout, which
+        # --print-config and --list-fields keep for their output.
+        with contextlib.redirect_stdout(sys.stderr):
+            return make_env(name)
     except ValueError as e:
         raise ConfigError(str(e)) from None
 

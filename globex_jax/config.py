@@ -20,6 +20,7 @@ LOCAL_PRIORS = ("previous", "normal")
 LOCAL_INITS = ("encoder_zero", "normal")
 MI_NEGATIVES = ("all_pairs", "other_tasks")
 MATMUL_PRECISIONS = ("highest", "high", "default")
+COMPUTE_DTYPES = ("float32", "bfloat16")
 
 TRACED_FIELDS = (
     "beta_g",
@@ -111,6 +112,7 @@ class Config:
     checkpoint_every: int = 10
     max_to_keep: int = 3
     matmul_precision: str = "highest"
+    compute_dtype: str = "float32"
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -358,7 +360,7 @@ def validate(cfg: Config, env: Any) -> None:
         bad("tau", f"must be in (0, 1], got {cfg.tau}")
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
-        matmul_precision=MATMUL_PRECISIONS,
+        matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
@@ -456,6 +458,8 @@ FIELD_DOCS: dict[str, str] = {
     "max_to_keep": "checkpoints kept in the run directory",
     "matmul_precision": "float32 matmul precision: highest (full float32, the default), high (TF32 on GPUs) or "
                         "default",
+    "compute_dtype": "dtype of activations and matmul inputs: float32 (the default) or bfloat16; parameters and "
+                     "optimiser states stay float32",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
 }

@@ -1,11 +1,15 @@
 """Flax modules: encoders, decoder, vCLUB net, actor and critics (SPEC section 1).
 
 Every module works on any leading batch shape: inputs are [..., features].
+
+`dtype` is the compute dtype (config field `compute_dtype`): the dtype of the activations and of the matmul
+inputs. Parameters are float32 whatever it is (flax's `param_dtype`), so the optimiser's states and updates stay
+float32, and every module returns float32, so the losses are computed in float32.
 """
 
 from __future__ import annotations
 
-from typing import Sequence
+from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
@@ -23,12 +27,14 @@ class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
     kernel_init: nn.initializers.Initializer = xavier_normal
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
+        dense = lambda w: nn.Dense(w, kernel_init=self.kernel_init, bias_init=zeros, dtype=self.dtype)  # noqa: E731
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=self.kernel_init, bias_init=zeros)(x))
-        return nn.Dense(self.out, kernel_init=self.kernel_init, bias_init=zeros)(x)
+            x = nn.relu(dense(width)(x))
+        return dense(self.out)(x).astype(jnp.float32)
 
 
 class GaussianEncoder(nn.Module):
@@ -36,10 +42,11 @@ class GaussianEncoder(nn.Module):
 
     hidden: Sequence[int]
     latent_dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, c):
-        h = MLP(self.hidden, 2 * self.latent_dim)(c)
+        h = MLP(self.hidden, 2 * self.latent_dim, dtype=self.dtype)(c)
         mu, raw = jnp.split(h, 2, axis=-1)
         return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
 
@@ -49,11 +56,13 @@ class ClubNet(nn.Module):
 
     hidden: int
     latent_dim: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        mu = nn.Dense(self.latent_dim)(nn.relu(nn.Dense(self.hidden)(x)))
-        logvar = jnp.tanh(nn.Dense(self.latent_dim)(nn.relu(nn.Dense(self.hidden)(x))))
+        dense = lambda w: nn.Dense(w, dtype=self.dtype)  # noqa: E731
+        mu = dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32)
+        logvar = jnp.tanh(dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32))
         return mu, logvar
 
 
@@ -62,13 +71,15 @@ class Policy(nn.Module):
 
     hidden: Sequence[int]
     action_size: int
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
+        dense = lambda w: nn.Dense(w, kernel_init=xavier_uniform, bias_init=zeros, dtype=self.dtype)  # noqa: E731
         for width in self.hidden:
-            x = nn.relu(nn.Dense(width, kernel_init=xavier_uniform, bias_init=zeros)(x))
-        mean = nn.Dense(self.action_size, kernel_init=xavier_uniform, bias_init=zeros)(x)
-        log_std = nn.Dense(self.action_size, kernel_init=xavier_uniform, bias_init=zeros)(x)
+            x = nn.relu(dense(width)(x))
+        mean = dense(self.action_size)(x).astype(jnp.float32)
+        log_std = dense(self.action_size)(x).astype(jnp.float32)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
@@ -76,10 +87,11 @@ class Scalar(nn.Module):
     """Q(s, a, z) or V(s, z): inputs concatenated upstream, [..., D] -> [...]."""
 
     hidden: Sequence[int]
+    dtype: Any = jnp.float32
 
     @nn.compact
     def __call__(self, x):
-        return MLP(self.hidden, 1)(x)[..., 0]
+        return MLP(self.hidden, 1, dtype=self.dtype)(x)[..., 0]
 
 
 class Networks:
@@ -87,14 +99,15 @@ class Networks:
 
     def __init__(self, cfg, obs_size: int, action_size: int, context_size: int):
         L = cfg.latent_dim
+        dt = jnp.dtype(cfg.compute_dtype)
         self.globex = cfg.algo == "globex"
-        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L)
-        self.enc_l = GaussianEncoder(cfg.encoder_hidden, L)
-        self.dec = MLP(cfg.decoder_hidden, context_size)
-        self.club = ClubNet(cfg.club_hidden, L)
-        self.policy = Policy(cfg.rl_hidden, action_size)
-        self.q = Scalar(cfg.rl_hidden)
-        self.v = Scalar(cfg.rl_hidden)
+        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt)
+        self.enc_l = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt)
+        self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt)
+        self.club = ClubNet(cfg.club_hidden, L, dtype=dt)
+        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt)
+        self.q = Scalar(cfg.rl_hidden, dtype=dt)
+        self.v = Scalar(cfg.rl_hidden, dtype=dt)
         self.obs_size, self.action_size, self.context_size = obs_size, action_size, context_size
         zg = L if cfg.sample_global_embedding else 2 * L
         zl = (L if cfg.sample_local_embedding else 2 * L) if self.globex else 0

@@ -104,8 +104,8 @@ BAD = [
     (["--epochs", "2.5"], "epochs"),
     # more rows per task than int32 indices reach
     (["--epochs", "100000000"], "epochs"),
-    # buffers of about 0.5 TB: refused from the state's shapes, quoting the estimate
-    (["--epochs", "1000000", "--set", "num_train_tasks=100"], "memory"),
+    # buffers of about 90 GiB: refused from the state's shapes, quoting the estimate
+    (["--epochs", "20000000", "--set", "num_train_tasks=100"], "memory"),
     (["--config", "no-such-config.json"], "config"),
     (["--env", "cheetah-vel", "--config", "no-such-config.json"], "config"),
 ]

@@ -57,11 +57,11 @@ def test_a_refused_run_leaves_an_existing_directory_untouched(tmp_path, capsys):
 
 
 def test_the_memory_refusal_quotes_the_estimate(tmp_path, capsys):
-    assert main([*TINY, "--epochs", "1000000", "--set", "num_train_tasks=100", "--out", str(tmp_path / "x")]) == 2
+    assert main([*TINY, "--epochs", "20000000", "--set", "num_train_tasks=100", "--out", str(tmp_path / "x")]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: memory: the training state of 1 run of this config takes about ")
     gib = float(err.split("takes about ")[1].split()[0])
-    assert 300 < gib < 1000  # about 8e9 rows of ~60 bytes
+    assert 60 < gib < 120  # about 1.6e9 rows of about 56 bytes
     assert not (tmp_path / "x").exists()
 
 
@@ -173,7 +173,7 @@ def _spawn(args):
 def test_one_run_directory_has_one_writer_and_a_dead_writer_s_lock_is_taken_over(tmp_path):
     out = tmp_path / "run"
     # A long run (many short epochs, a checkpoint every 5), so that it is still going while the others start.
-    first = _spawn([*TINY, "--epochs", "100000", "--set", "grad_steps_per_epoch=50", "--set", "checkpoint_every=5",
+    first = _spawn([*TINY, "--epochs", "2000", "--set", "grad_steps_per_epoch=200", "--set", "checkpoint_every=5",
                     "--out", str(out)])
     t0 = time.monotonic()
     while not (out / "checkpoints" / "5").is_dir():
@@ -197,5 +197,5 @@ def test_one_run_directory_has_one_writer_and_a_dead_writer_s_lock_is_taken_over
                             str(latest + 1), "--quiet"], cwd=ROOT, env=dict(os.environ, PYTHONPATH=ROOT),
                            capture_output=True, text=True, timeout=600)
     assert third.returncode == 0, third.stderr[-2000:]
-    assert f"resumed {out} from epoch {latest} of 100000" in third.stderr
+    assert f"resumed {out} from epoch {latest} of 2000" in third.stderr
     assert max(r["epoch"] for r in run_rows(out)) == latest + 1
