@@ -1,0 +1,364 @@
+"""experiments.stats on numbers worked by hand, and experiments.report on tiny runs: every value of the table
+recomputed from metrics.jsonl, seeds merged across directories, and every refused merge named."""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import os
+
+import numpy as np
+import pytest
+
+from experiments import report, stats
+
+# ---- statistics on fixed numbers ------------------------------------------------------------------------------
+
+
+def t_quantile_df2(p: float) -> float:
+    """The Student-t quantile with 2 degrees of freedom, in closed form."""
+    return (2 * p - 1) * math.sqrt(2 / (4 * p * (1 - p)))
+
+
+def t_sf_df2(t: float) -> float:
+    """P(T > t) for 2 degrees of freedom, in closed form: F(t) = 1/2 + t / (2 sqrt(2 + t^2))."""
+    return 0.5 - t / (2 * math.sqrt(2 + t * t))
+
+
+def t_sf_df1(t: float) -> float:
+    """P(T > t) for 1 degree of freedom (Cauchy): F(t) = 1/2 + atan(t) / pi."""
+    return 0.5 - math.atan(t) / math.pi
+
+
+def test_final_performance_is_the_mean_of_the_last_ten_evaluations():
+    assert stats.final_performance(list(range(1, 13))) == pytest.approx(7.5)  # mean of 3..12
+    assert stats.final_performance([4.0, 6.0]) == 5.0  # fewer than 10: all of them
+
+
+def test_mean_ci_is_the_student_t_interval():
+    # [1, 2, 4]: mean 7/3, sample variance ((4/3)^2 + (1/3)^2 + (5/3)^2) / 2 = 7/3.
+    iv = stats.mean_ci([1.0, 2.0, 4.0])
+    half = t_quantile_df2(0.975) * math.sqrt(7 / 3) / math.sqrt(3)
+    assert t_quantile_df2(0.975) == pytest.approx(4.302653, abs=1e-6)  # the printed t-table value
+    assert (iv.estimate, iv.n) == (pytest.approx(7 / 3), 3)
+    assert (iv.low, iv.high) == (pytest.approx(7 / 3 - half), pytest.approx(7 / 3 + half))
+    # Two seeds: one degree of freedom, t = tan(0.475 pi) = 12.706.
+    iv = stats.mean_ci([1.0, 3.0])
+    half = math.tan(math.pi * 0.475) * math.sqrt(2) / math.sqrt(2)
+    assert (iv.low, iv.high) == (pytest.approx(2 - half), pytest.approx(2 + half))
+
+
+def test_one_seed_has_no_interval_and_says_so():
+    for iv in (stats.mean_ci([3.0]), stats.iqm_ci([3.0])):
+        assert (iv.estimate, iv.low, iv.high, iv.n) == (3.0, None, None, 1)
+        assert iv.note == "1 seed: no confidence interval"
+    t = stats.compare({0: 1.0}, {0: 0.0})
+    assert (t.kind, t.p, t.effect, t.difference) == ("paired", None, None, 1.0) and "2 seeds" in t.note
+
+
+def test_paired_t_test_by_hand():
+    # d = a - b = [2, 1, 4]: mean 7/3, SD sqrt(7/3), t = (7/3) / (sqrt(7/3) / sqrt(3)) = sqrt(7), 2 d.o.f.
+    t = stats.paired_test([3.0, 5.0, 10.0], [1.0, 4.0, 6.0])
+    assert (t.kind, t.n_a, t.effect_name) == ("paired", 3, "d_z")
+    assert t.statistic == pytest.approx(math.sqrt(7))
+    assert t.p == pytest.approx(t_sf_df2(math.sqrt(7)))
+    assert t.p == pytest.approx(0.059041, abs=1e-6)
+    assert t.effect == pytest.approx((7 / 3) / math.sqrt(7 / 3))  # Cohen's d_z
+    # One-sided: the same data the other way round is far from significant.
+    assert stats.paired_test([1.0, 4.0, 6.0], [3.0, 5.0, 10.0]).p == pytest.approx(1 - t.p)
+    # n = 2: d = [1, 2], t = 1.5 / (sqrt(0.5) / sqrt(2)) = 3, 1 d.o.f.
+    t2 = stats.paired_test([2.0, 5.0], [1.0, 3.0])
+    assert t2.p == pytest.approx(t_sf_df1(3.0))
+
+
+def test_welch_test_by_hand():
+    from scipy.stats import t as student_t
+
+    a, b = [1.0, 2.0, 4.0], [0.0, 1.0]  # means 7/3 and 1/2, variances 7/3 and 1/2
+    se2a, se2b = (7 / 3) / 3, 0.5 / 2
+    tstat = (7 / 3 - 1 / 2) / math.sqrt(se2a + se2b)
+    dof = (se2a + se2b) ** 2 / (se2a ** 2 / 2 + se2b ** 2 / 1)  # Welch-Satterthwaite
+    res = stats.welch_test(a, b)
+    assert (res.kind, res.n_a, res.n_b, res.effect_name) == ("welch", 3, 2, "d_av")
+    assert res.statistic == pytest.approx(tstat)
+    assert res.p == pytest.approx(student_t.sf(tstat, dof))
+    assert res.effect == pytest.approx((7 / 3 - 1 / 2) / math.sqrt((7 / 3 + 1 / 2) / 2))
+    # compare() pairs only identical seed sets.
+    assert stats.compare({0: 1.0, 1: 2.0, 2: 4.0}, {5: 0.0, 6: 1.0}).p == pytest.approx(res.p)
+
+
+def test_a_test_without_variance_says_so():
+    t = stats.paired_test([2.0, 3.0], [1.0, 2.0])  # differences all 1
+    assert t.p is None and "all equal" in t.note
+
+
+def test_iqm_and_its_bootstrap_interval_are_deterministic_and_leave_numpy_alone():
+    values = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 100.0]
+    np.random.seed(123)
+    before = np.random.get_state()[1].copy()
+    iv = stats.iqm_ci(values, reps=500)
+    assert np.array_equal(np.random.get_state()[1], before)  # the caller's global RNG is put back
+    assert iv.estimate == pytest.approx(np.mean([3.0, 4.0, 5.0, 6.0]))  # the middle half of eight values
+    assert 1.0 <= iv.low <= iv.estimate <= iv.high <= 100.0
+    assert stats.iqm_ci(values, reps=500) == iv
+    # Two values: a resample is (a, a), (a, b) or (b, b), a quarter of them each way, so the 2.5% and 97.5%
+    # percentiles are the two values themselves.
+    two = stats.iqm_ci([1.0, 3.0], reps=500)
+    assert (two.estimate, two.low, two.high) == (2.0, 1.0, 3.0)
+
+
+# ---- report on tiny runs ----------------------------------------------------------------------------------------
+
+EPOCHS = 12  # more than the 10 evaluations that final performance averages
+
+
+@pytest.fixture(scope="session")
+def tiny_runs(tmp_path_factory):
+    """GLOBEX and PEARL on the point robot, seeds 0 and 1 each, tiny preset: {algo: run directory}."""
+    from experiments.train import main as train
+
+    root = tmp_path_factory.mktemp("runs")
+    dirs = {}
+    for algo in ("globex", "pearl"):
+        dirs[algo] = str(root / algo)
+        code = train(["--env", "point-robot", "--algo", algo, "--preset", "tiny", "--seeds", "0,1", "--epochs",
+                      str(EPOCHS), "--set", "grad_steps_per_epoch=2", "--out", dirs[algo], "--quiet"])
+        assert code == 0
+    return dirs
+
+
+def rows_of(run_dir: str) -> list[dict]:
+    return [json.loads(line) for line in open(os.path.join(run_dir, "metrics.jsonl"))]
+
+
+def copy_run(src: str, dst: str, seeds=None, relabel=None, config=None, git=None, row_extra=None) -> str:
+    """A copy of a run directory's config.json and metrics.jsonl, edited: keep only `seeds`, rename seeds by
+    `relabel`, change config fields, add a git record, add fields to every metrics row (row_extra(row))."""
+    os.makedirs(dst)
+    record = json.load(open(os.path.join(src, "config.json")))
+    rows = rows_of(src)
+    if seeds is not None:
+        record["runs"] = [r for r in record["runs"] if r["seed"] in seeds]
+        rows = [r for r in rows if r["seed"] in seeds]
+    if relabel is not None:
+        for r in record["runs"] + rows:
+            r["seed"] = relabel[r["seed"]]
+    record["seeds"] = sorted({r["seed"] for r in record["runs"]})
+    record["config"].update(config or {})
+    if git is not None:
+        record["git"] = git
+    for r in rows:
+        r.update(row_extra(r) if row_extra else {})
+    json.dump(record, open(os.path.join(dst, "config.json"), "w"))
+    with open(os.path.join(dst, "metrics.jsonl"), "w") as f:
+        f.writelines(json.dumps(r) + "\n" for r in rows)
+    return dst
+
+
+def run_report(dirs, out, *extra) -> int:
+    return report.main([*map(str, dirs), "--out", str(out), "--bootstrap-reps", "200", *extra])
+
+
+def read_csv(path) -> list[dict]:
+    return list(csv.DictReader(open(path)))
+
+
+def final_by_seed(run_dir: str, key: str = "adapt_return") -> dict[int, float]:
+    """Recomputed from metrics.jsonl: each seed's mean over its last 10 evaluations."""
+    rows = rows_of(run_dir)
+    out = {}
+    for seed in sorted({r["seed"] for r in rows}):
+        mine = sorted((r for r in rows if r["seed"] == seed), key=lambda r: r["epoch"])
+        out[seed] = sum(r[key] for r in mine[-10:]) / len(mine[-10:])
+    return out
+
+
+def test_every_table_value_is_recomputed_from_the_metrics(tiny_runs, tmp_path, capsys):
+    out = tmp_path / "report"
+    assert run_report([tiny_runs["globex"], tiny_runs["pearl"]], out) == 0
+    table = {r["algo"]: r for r in read_csv(out / "table.csv")}
+    assert set(table) == {"globex", "pearl"}
+    md = open(out / "table.md").read()
+    t1 = math.tan(math.pi * 0.475)  # the 97.5% t quantile at 1 degree of freedom (2 seeds)
+    finals = {}
+    for algo, run_dir in tiny_runs.items():
+        row, rows = table[algo], rows_of(run_dir)
+        finals[algo] = f = final_by_seed(run_dir)
+        assert len(rows) == 2 * EPOCHS
+        assert (row["env"], row["preset"], row["seeds"], row["n_seeds"]) == ("point-robot", "tiny", "0 1", "2")
+        assert int(row["epochs"]) == int(row["planned_epochs"]) == EPOCHS
+        assert int(row["env_steps"]) == max(r["env_steps"] for r in rows)
+        a, b = f[0], f[1]
+        mean, half = (a + b) / 2, t1 * abs(a - b) / math.sqrt(2) / math.sqrt(2)
+        assert float(row["adapt_return_mean"]) == pytest.approx(mean, rel=1e-12)
+        assert float(row["adapt_return_ci_low"]) == pytest.approx(mean - half, rel=1e-12)
+        assert float(row["adapt_return_ci_high"]) == pytest.approx(mean + half, rel=1e-12)
+        # The IQM of two values is their mean; its bootstrap interval spans the two (see the stats test).
+        assert float(row["adapt_return_iqm"]) == pytest.approx(mean, rel=1e-12)
+        assert float(row["adapt_return_iqm_low"]) == pytest.approx(min(a, b), rel=1e-12)
+        assert float(row["adapt_return_iqm_high"]) == pytest.approx(max(a, b), rel=1e-12)
+        assert (f"| {algo} | 2 (0 1) | {EPOCHS} | {row['env_steps']} | {mean:.2f} ± {half:.2f} | "
+                f"{mean:.2f} [{min(a, b):.2f}, {max(a, b):.2f}] |") in md
+    g, p = finals["globex"], finals["pearl"]
+    d = [g[0] - p[0], g[1] - p[1]]
+    mean_d, sd_d = (d[0] + d[1]) / 2, abs(d[0] - d[1]) / math.sqrt(2)
+    tstat = mean_d / (sd_d / math.sqrt(2))
+    row = table["globex"]
+    assert (row["baseline"], row["test"], row["effect_size"]) == ("pearl", "paired", "d_z")
+    assert float(row["adapt_return_difference"]) == pytest.approx(mean_d, rel=1e-12)
+    assert float(row["adapt_return_statistic"]) == pytest.approx(tstat, rel=1e-9)
+    assert float(row["adapt_return_p"]) == pytest.approx(t_sf_df1(tstat), rel=1e-9)
+    assert float(row["adapt_return_effect"]) == pytest.approx(mean_d / sd_d, rel=1e-9)
+    assert table["pearl"]["test"] == table["pearl"]["adapt_return_p"] == ""
+    assert (f"| globex | pearl | adapt_return | paired, 2 seeds | {mean_d:+.2f} | {t_sf_df1(tstat):.3g} | "
+            f"d_z = {mean_d / sd_d:.2f} |") in md
+    # Packages and machine beside the table; the commit is unknown (no git record) and said to be.
+    versions = json.load(open(os.path.join(tiny_runs["globex"], "config.json")))["versions"]
+    assert f"jax {versions['jax']}" in md and "| cpu |" in md and "commit unknown for" in md
+    for name in ("fig5_curves.png", "fig5_curves.pdf"):
+        assert os.path.getsize(out / name) > 1000, name
+    assert open(out / "fig5_curves.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n"
+    assert open(out / "fig5_curves.pdf", "rb").read(5) == b"%PDF-"
+    assert capsys.readouterr().out.startswith(f"wrote {out}/table.md")
+
+
+def test_fig5_curve_is_the_mean_over_seeds_with_a_t_band(tiny_runs):
+    from experiments.figures import curve
+    from experiments.rundirs import group_runs, load_run_dir
+
+    (group,) = group_runs(load_run_dir(tiny_runs["pearl"]))
+    x, mean, low, high = curve(group)
+    rows = rows_of(tiny_runs["pearl"])
+    for i, epoch in enumerate(range(1, EPOCHS + 1)):
+        a, b = (next(r for r in rows if r["seed"] == s and r["epoch"] == epoch) for s in (0, 1))
+        half = math.tan(math.pi * 0.475) * abs(a["adapt_return"] - b["adapt_return"]) / 2
+        assert x[i] == a["env_steps"] == b["env_steps"]
+        assert mean[i] == pytest.approx((a["adapt_return"] + b["adapt_return"]) / 2)
+        assert (low[i], high[i]) == (pytest.approx(mean[i] - half), pytest.approx(mean[i] + half))
+
+
+def test_seeds_merged_from_two_directories_equal_one_run_with_both(tiny_runs, tmp_path):
+    whole, pearl = tiny_runs["globex"], tiny_runs["pearl"]
+    part0 = copy_run(whole, str(tmp_path / "globex-seeds-0"), seeds={0})
+    part1 = copy_run(whole, str(tmp_path / "globex-seeds-1"), seeds={1})
+    assert run_report([whole, pearl], tmp_path / "one") == 0
+    assert run_report([part0, part1, pearl], tmp_path / "two") == 0
+    assert open(tmp_path / "one" / "table.csv").read() == open(tmp_path / "two" / "table.csv").read()
+    md = open(tmp_path / "two" / "table.md").read()
+    assert f"{part0}<br>{part1}" in md  # both directories listed as the group's provenance
+
+
+def test_a_merge_of_different_configs_is_refused_naming_the_field(tiny_runs, tmp_path, capsys):
+    whole = tiny_runs["globex"]
+    part0 = copy_run(whole, str(tmp_path / "a"), seeds={0})
+    other = copy_run(whole, str(tmp_path / "b"), seeds={1}, config={"grad_steps_per_epoch": 3})
+    assert run_report([part0, other], tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: grad_steps_per_epoch: ")
+    assert "--vary grad_steps_per_epoch" in err
+    # Named with --vary, they are two groups, labelled by that field.
+    assert run_report([part0, other], tmp_path / "out", "--vary", "grad_steps_per_epoch") == 0
+    assert [r["group"] for r in read_csv(tmp_path / "out" / "table.csv")] == [
+        "globex, grad_steps_per_epoch=2", "globex, grad_steps_per_epoch=3"]
+    # checkpoint_every changes what is saved, not what is learned: those runs still merge.
+    third = copy_run(whole, str(tmp_path / "c"), seeds={1}, config={"checkpoint_every": 7})
+    assert run_report([part0, third], tmp_path / "out2") == 0
+
+
+def test_different_commits_are_refused_unless_allowed(tiny_runs, tmp_path, capsys):
+    whole = tiny_runs["globex"]
+    a = copy_run(whole, str(tmp_path / "a"), seeds={0}, git={"commit": "a" * 40, "dirty": False})
+    b = copy_run(whole, str(tmp_path / "b"), seeds={1}, git={"commit": "b" * 40, "dirty": True})
+    assert run_report([a, b], tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: git: ") and "--allow-commit-mismatch" in err and len(err.splitlines()) == 1
+    assert run_report([a, b], tmp_path / "out", "--allow-commit-mismatch") == 0
+    md = open(tmp_path / "out" / "table.md").read()
+    assert f"| {'a' * 12}<br>{'b' * 12} (dirty) |" in md and "commit unknown" not in md
+
+
+@pytest.mark.parametrize("case, message", [
+    ("missing", "run directory: "),
+    ("no-metrics", "metrics: "),
+    ("no-config", "config: "),
+    ("duplicate", "seeds: seed 0 of globex on point-robot (tiny preset) appears twice"),
+    ("epochs", "epochs: runs of globex on point-robot"),
+    ("damaged", "config: "),
+])
+def test_bad_input_is_one_line_and_exit_2(tiny_runs, tmp_path, capsys, case, message):
+    whole = tiny_runs["globex"]
+    if case == "missing":
+        dirs = [tmp_path / "nowhere"]
+    elif case == "no-metrics":
+        d = copy_run(whole, str(tmp_path / "d"))
+        os.remove(os.path.join(d, "metrics.jsonl"))
+        dirs = [d]
+    elif case == "no-config":
+        d = copy_run(whole, str(tmp_path / "d"))
+        os.remove(os.path.join(d, "config.json"))
+        dirs = [d]
+    elif case == "duplicate":
+        dirs = [whole, copy_run(whole, str(tmp_path / "d"), seeds={0})]
+    elif case == "epochs":
+        short = copy_run(whole, str(tmp_path / "d"), seeds={1})
+        rows = [r for r in rows_of(short) if r["epoch"] <= EPOCHS - 1]
+        open(os.path.join(short, "metrics.jsonl"), "w").writelines(json.dumps(r) + "\n" for r in rows)
+        dirs = [copy_run(whole, str(tmp_path / "e"), seeds={0}), short]
+    else:
+        d = copy_run(whole, str(tmp_path / "d"))
+        record = json.load(open(os.path.join(d, "config.json")))
+        del record["runs"][0]["seed"]
+        json.dump(record, open(os.path.join(d, "config.json"), "w"))
+        dirs = [d]
+    assert run_report(dirs, tmp_path / "out") == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"error: {message}"), err
+
+
+def test_seeds_that_do_not_pair_get_welch_and_one_seed_no_interval(tiny_runs, tmp_path):
+    globex = tiny_runs["globex"]
+    pearl = copy_run(tiny_runs["pearl"], str(tmp_path / "p"), relabel={0: 2, 1: 3})
+    assert run_report([globex, pearl], tmp_path / "out") == 0
+    row = next(r for r in read_csv(tmp_path / "out" / "table.csv") if r["algo"] == "globex")
+    g, p = list(final_by_seed(globex).values()), list(final_by_seed(pearl).values())
+    assert (row["test"], row["effect_size"]) == ("welch", "d_av")
+    assert float(row["adapt_return_p"]) == pytest.approx(stats.welch_test(g, p).p, rel=1e-12)
+    assert "Welch, 2 vs 2 seeds" in open(tmp_path / "out" / "table.md").read()
+    # One seed a side: the table says there is no interval and no test, and still gets written.
+    one = copy_run(globex, str(tmp_path / "g0"), seeds={0})
+    pearl0 = copy_run(tiny_runs["pearl"], str(tmp_path / "p0"), seeds={0})
+    assert run_report([one, pearl0], tmp_path / "one") == 0
+    md = open(tmp_path / "one" / "table.md").read()
+    assert "(1 seed: no confidence interval)" in md and "n/a (a paired test needs 2 seeds)" in md
+
+
+def test_optional_columns_chain_success_and_ood(tiny_runs, tmp_path):
+    """adapt_return_chain and success_rate in the metrics rows, and an ood.json beside them, add columns."""
+    def extra(row):
+        return {"adapt_return_chain": row["adapt_return"] - 1.0, "success_rate": (row["epoch"] % 3) / 3}
+
+    g = copy_run(tiny_runs["globex"], str(tmp_path / "g"), row_extra=extra)
+    json.dump({"runs": [{"seed": 0, "adapt_return": -30.0}, {"seed": 1, "adapt_return": -20.0}]},
+              open(os.path.join(g, "ood.json"), "w"))
+    p = copy_run(tiny_runs["pearl"], str(tmp_path / "p"), row_extra=extra)
+    json.dump({"runs": [{"seed": 0, "adapt_return": -31.0}, {"seed": 1, "adapt_return": -22.0}]},
+              open(os.path.join(p, "ood.json"), "w"))
+    assert run_report([g, p], tmp_path / "out") == 0
+    row = next(r for r in read_csv(tmp_path / "out" / "table.csv") if r["algo"] == "globex")
+    chain = final_by_seed(g, "adapt_return_chain")
+    success = final_by_seed(g, "success_rate")
+    assert float(row["adapt_return_chain_mean"]) == pytest.approx((chain[0] + chain[1]) / 2, rel=1e-12)
+    assert float(row["success_rate_mean"]) == pytest.approx((success[0] + success[1]) / 2, rel=1e-12)
+    assert float(row["ood_adapt_return_mean"]) == -25.0
+    # OOD differences 1 and 2: t = 1.5 / (sqrt(0.5) / sqrt(2)) = 3.
+    assert float(row["ood_adapt_return_p"]) == pytest.approx(t_sf_df1(3.0), rel=1e-9)
+    md = open(tmp_path / "out" / "table.md").read()
+    assert "OOD adapt_return: mean ± 95% CI" in md and "adapt_return (chain): IQM [95% CI]" in md
+    # An ood.json that covers only some runs of a group: no column, and a note that says why.
+    os.remove(os.path.join(p, "ood.json"))
+    json.dump({"runs": [{"seed": 0, "adapt_return": -31.0}]}, open(os.path.join(p, "ood.json"), "w"))
+    assert run_report([g, p], tmp_path / "out2") == 0
+    row = next(r for r in read_csv(tmp_path / "out2" / "table.csv") if r["algo"] == "pearl")
+    assert row["ood_adapt_return_mean"] == ""
+    assert "no ood_adapt_return column, since" in open(tmp_path / "out2" / "table.md").read()
