@@ -41,8 +41,11 @@ def _colours(groups: list[Group]) -> dict[str, str]:
 
 
 def learning_curves(groups: list[Group], stem: str) -> list[str]:
-    """Fig. 5: one panel per env, one colour per algorithm (a line style per variant); writes stem.png and
-    stem.pdf and returns their paths."""
+    """Fig. 5: one panel per env, one colour per algorithm; writes stem.png and stem.pdf and returns their paths.
+
+    An env's ablation variants are left to their own figures where the env has groups that depart from nothing
+    (the main comparison); otherwise each variant gets a line style.
+    """
     envs = list(dict.fromkeys(g.env for g in groups))
     cols = min(3, len(envs))
     rows = math.ceil(len(envs) / cols)
@@ -50,7 +53,8 @@ def learning_curves(groups: list[Group], stem: str) -> list[str]:
     colours = _colours(groups)
     for ax, env in zip(axes.flat, envs):
         styles: dict[str, int] = {}
-        for g in (g for g in groups if g.env == env):
+        mine = [g for g in groups if g.env == env]
+        for g in [g for g in mine if not g.departs] or mine:
             style = VARIANT_STYLES[styles.setdefault(g.algo, 0) % len(VARIANT_STYLES)]
             styles[g.algo] += 1
             x, mean, low, high = curve(g)

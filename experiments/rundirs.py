@@ -14,6 +14,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import os
+from collections import Counter
 from collections.abc import Callable, Iterable
 
 from experiments.stats import final_performance
@@ -162,7 +163,10 @@ class Group:
     preset: str
     variant: tuple[tuple[str, object], ...]  # (field, value) of the variant fields
     runs: list[Run]  # sorted by seed
-    label: str = ""  # set by group_runs: the algorithm, and what tells it from its env's other groups
+    # Set by group_runs: the variant fields in which it departs from its env's other groups of its algorithm,
+    # and its label (the algorithm, then those).
+    departs: tuple[tuple[str, object], ...] = ()
+    label: str = ""
 
     @property
     def seeds(self) -> list[int]:
@@ -245,18 +249,21 @@ def _hashable(value):
 
 
 def _label(groups: list[Group]) -> None:
-    """Each group's label: its algorithm, then the preset where its env has several, then the variant fields
-    whose values differ between the env's groups of that algorithm."""
+    """Each group's label: its algorithm, the preset where its env has several, and the variant fields in which
+    it departs from the env's other groups of that algorithm: from the value most of them share where one does
+    (an ablation's baseline), else every such field."""
     for g in groups:
         same_env = [h for h in groups if h.env == g.env]
         same_algo = [h for h in same_env if h.algo == g.algo and h.preset == g.preset]
-        parts = [g.algo]
-        if len({h.preset for h in same_env}) > 1:
-            parts.append(f"{g.preset} preset")
+        shown = []
         for i, (field, value) in enumerate(g.variant):
-            if len({h.variant[i][1] for h in same_algo}) > 1:
-                parts.append(f"{field}={_show(value)}")
-        g.label = ", ".join(parts)
+            counts = Counter(h.variant[i][1] for h in same_algo)
+            (common, n), *rest = counts.most_common()
+            if rest and (value != common or n == rest[0][1]):
+                shown.append((field, value))
+        g.departs = tuple(shown)
+        parts = [g.algo] + ([f"{g.preset} preset"] if len({h.preset for h in same_env}) > 1 else [])
+        g.label = ", ".join(parts + [f"{field}={_show(value)}" for field, value in shown])
 
 
 def _show(value) -> str:

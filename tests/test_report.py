@@ -362,3 +362,24 @@ def test_optional_columns_chain_success_and_ood(tiny_runs, tmp_path):
     row = next(r for r in read_csv(tmp_path / "out2" / "table.csv") if r["algo"] == "pearl")
     assert row["ood_adapt_return_mean"] == ""
     assert "no ood_adapt_return column, since" in open(tmp_path / "out2" / "table.md").read()
+
+
+def test_ablation_variants_are_labelled_by_what_they_change_and_each_tested(tiny_runs, tmp_path):
+    """As the paper suite's point-robot groups: a main group, a c_mi sweep without the main value, and a
+    local_prior variant; --vary names the set field, the swept one is a variant field by itself."""
+    main, pearl = tiny_runs["globex"], tiny_runs["pearl"]
+    prior = copy_run(main, str(tmp_path / "prior"), config={"local_prior": "normal"})
+    sweep = copy_run(main, str(tmp_path / "sweep"))
+    record = json.load(open(os.path.join(sweep, "config.json")))
+    record["sweep"] = {"c_mi": [0.0, 0.2]}
+    record["runs"] = [{"seed": s, "c_mi": c} for c in (0.0, 0.2) for s in (0, 1)]
+    json.dump(record, open(os.path.join(sweep, "config.json"), "w"))
+    rows = [dict(r, c_mi=c) for c in (0.0, 0.2) for r in rows_of(main)]
+    open(os.path.join(sweep, "metrics.jsonl"), "w").writelines(json.dumps(r) + "\n" for r in rows)
+    assert run_report([main, prior, sweep, pearl], tmp_path / "out", "--vary", "local_prior") == 0
+    table = read_csv(tmp_path / "out" / "table.csv")
+    assert [r["group"] for r in table] == ["globex", "globex, c_mi=0", "globex, c_mi=0.2",
+                                           "globex, local_prior=normal", "pearl"]
+    assert all(r["baseline"] == "pearl" and r["test"] == "paired" for r in table[:4])
+    # The c_mi=0 runs are copies of the main runs' rows: the same statistics.
+    assert table[1]["adapt_return_mean"] == table[0]["adapt_return_mean"]
