@@ -134,6 +134,9 @@ def _group(raw: dict, defaults: dict, schedules: dict, index: int) -> Group:
         raise SuiteError(f"{where}: missing key(s) {', '.join(missing)}")
     if not isinstance(g["name"], str) or not re.fullmatch(r"[A-Za-z0-9][A-Za-z0-9._-]*", g["name"]):
         raise SuiteError(f"{where}: name must be a directory name of letters, digits, '.', '_' and '-'")
+    for key in ("overrides", "sweep"):
+        if not isinstance(g.get(key, {}), dict):
+            raise SuiteError(f"{where}: {key} must be a table of field = value, got {g[key]!r}")
     overrides = {}
     if "schedule" in g:
         if g["schedule"] not in schedules:
@@ -157,6 +160,8 @@ def _group(raw: dict, defaults: dict, schedules: dict, index: int) -> Group:
             if (not isinstance(values, list) or not values or any(
                     isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) for v in values)):
                 raise ConfigError(f"sweep: {field} needs a non-empty list of finite numbers, got {values!r}")
+            if len(set(values)) != len(values):
+                raise ConfigError(f"sweep: {field} repeats a value in {values}")
         sweep = {k: [float(v) for v in vs] for k, vs in sweep.items()}
         for combo in itertools.product(*sweep.values()):
             validate(cfg.replace(**dict(zip(sweep, combo))), env)
@@ -180,9 +185,13 @@ def load_suite(path: str) -> Suite:
     for key in ("runs_dir", "out"):
         if not isinstance(raw.get(key), str):
             raise SuiteError(f"suite: {path} needs {key} = \"DIR\"")
-    if not raw.get("group"):
-        raise SuiteError(f"suite: {path} has no [[group]]")
-    groups = [_group(g, raw.get("defaults", {}), raw.get("schedules", {}), i) for i, g in enumerate(raw["group"])]
+    schedules = raw.get("schedules", {})
+    if (not isinstance(raw.get("defaults", {}), dict) or not isinstance(schedules, dict)
+            or not all(isinstance(v, dict) for v in schedules.values())):
+        raise SuiteError(f"suite: in {path}, [defaults] and each [schedules.NAME] must be tables of key = value")
+    if not isinstance(raw.get("group"), list) or not all(isinstance(g, dict) for g in raw["group"]):
+        raise SuiteError(f"suite: {path} has no [[group]] tables")
+    groups = [_group(g, raw.get("defaults", {}), schedules, i) for i, g in enumerate(raw["group"])]
     names = [g.name for g in groups]
     for name in names:
         if names.count(name) > 1:
@@ -271,7 +280,7 @@ def decide(group: Group, run_dir: str, seeds: list[int]) -> Step:
 
 
 def chunk_dir(runs_dir: str, name: str, seeds: list[int]) -> str:
-    return os.path.join(runs_dir, f"{name}-seeds-" + "-".join(map(str, seeds)))
+    return os.path.join(runs_dir, f"{name}-seeds-" + "-".join(map(str, sorted(seeds))))
 
 
 def plan(suite: Suite, runs_dir: str, chosen: list[str], seeds: list[int] | None) -> list[Step]:

@@ -220,7 +220,10 @@ def report(args, command: list[str]) -> list[str]:
     vary = [f.strip() for item in args.vary for f in item.split(",") if f.strip()]
     groups = group_runs(runs, vary, args.allow_commit_mismatch)
     summary, notes = summarize(groups, args.baseline, args.bootstrap_reps)
-    os.makedirs(args.out, exist_ok=True)
+    try:
+        os.makedirs(args.out, exist_ok=True)
+    except OSError as e:
+        raise ReportError(f"out: cannot make the directory {args.out} ({e.strerror})") from None
     md = os.path.join(args.out, "table.md")
     with open(md, "w") as f:
         f.write(table_md(summary, notes, args.baseline, args.bootstrap_reps, command))

@@ -285,6 +285,7 @@ def test_different_commits_are_refused_unless_allowed(tiny_runs, tmp_path, capsy
     ("duplicate", "seeds: seed 0 of globex on point-robot (tiny preset) appears twice"),
     ("epochs", "epochs: runs of globex on point-robot"),
     ("damaged", "config: "),
+    ("out-is-a-file", "out: cannot make the directory"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tiny_runs, tmp_path, capsys, case, message):
     whole = tiny_runs["globex"]
@@ -305,6 +306,9 @@ def test_bad_input_is_one_line_and_exit_2(tiny_runs, tmp_path, capsys, case, mes
         rows = [r for r in rows_of(short) if r["epoch"] <= EPOCHS - 1]
         open(os.path.join(short, "metrics.jsonl"), "w").writelines(json.dumps(r) + "\n" for r in rows)
         dirs = [copy_run(whole, str(tmp_path / "e"), seeds={0}), short]
+    elif case == "out-is-a-file":
+        (tmp_path / "out").write_text("")
+        dirs = [whole]
     else:
         d = copy_run(whole, str(tmp_path / "d"))
         record = json.load(open(os.path.join(d, "config.json")))
