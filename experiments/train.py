@@ -152,6 +152,10 @@ def git_record() -> dict:
 
 def load_run(run_dir: str):
     """The saved config, preset and runs of `run_dir`, for --resume."""
+    return _load_run(run_dir)[:3]
+
+
+def _load_run(run_dir: str):
     if not os.path.isdir(run_dir):
         raise ConfigError(f"resume: {run_dir} is not a directory")
     return load_saved_config(os.path.join(run_dir, "config.json"), "resume",
@@ -169,6 +173,7 @@ def load_saved_config(path: str, flag: str, missing_hint: str):
         specs = [RunSpec(int(r["seed"]), tuple((k, float(v)) for k, v in r.items() if k != "seed"))
                  for r in saved["runs"]]
         preset = saved["preset"]
+        sweep = {str(k): [float(x) for x in v] for k, v in saved.get("sweep", {}).items()}
     except FileNotFoundError:
         raise ConfigError(f"{flag}: {path} not found; {missing_hint}") from None
     except IsADirectoryError:
@@ -179,10 +184,10 @@ def load_saved_config(path: str, flag: str, missing_hint: str):
         raise ConfigError(f"{flag}: {path}: {e}") from None
     except (KeyError, TypeError, ValueError, AttributeError) as e:
         raise ConfigError(f"{flag}: {path} is damaged ({type(e).__name__}: {e})") from None
-    return cfg, preset, specs
+    return cfg, preset, specs, sweep
 
 
-def refuse_conflicts(args, run_dir: str, cfg: Config, preset: str, specs) -> None:
+def refuse_conflicts(args, run_dir: str, cfg: Config, preset: str, specs, saved_sweep: dict) -> None:
     """A resumed run keeps its saved config: a flag that would change it is refused, naming the field."""
     from globex_jax.run import parse_seeds, parse_sweep
 
@@ -203,8 +208,8 @@ def refuse_conflicts(args, run_dir: str, cfg: Config, preset: str, specs) -> Non
     saved_seeds = sorted({s.seed for s in specs})
     if args.seeds is not None and sorted(parse_seeds(args.seeds)) != saved_seeds:
         conflict("seeds", f"--seeds {args.seeds}", saved_seeds)
-    saved_sweep = {k: sorted({dict(s.swept)[k] for s in specs}) for k, _ in specs[0].swept}
-    if args.sweeps and {k: sorted(set(v)) for k, v in parse_sweep(args.sweeps).items()} != saved_sweep:
+    if args.sweeps and ({k: sorted(v) for k, v in parse_sweep(args.sweeps).items()}
+                        != {k: sorted(v) for k, v in saved_sweep.items()}):
         conflict("sweep", " ".join(f"--sweep {s}" for s in args.sweeps), saved_sweep)
     for field, value in parse_overrides(args.sets, args.epochs).items():
         if value != getattr(cfg, field):
@@ -310,20 +315,17 @@ def _make_env(name: str):
         raise ConfigError(str(e)) from None
 
 
-def _saved_sweep(specs) -> dict[str, list[float]]:
-    """The sweep of saved runs, each field's values in the order the runs hold them."""
-    return {k: list(dict.fromkeys(dict(s.swept)[k] for s in specs)) for k, _ in specs[0].swept}
-
-
 def check_sweep(cfg: Config, overrides: dict, sweep: dict) -> None:
     """Refuse sweeps that would silently do nothing; warn of --set fields the algorithm never reads."""
     from globex_jax.config import UNUSED_BY_ALGO
 
-    both = [k for k in sweep if k in overrides]
+    from globex_jax.run import sweep_fields
+
+    both = [k for k in sweep_fields(sweep) if k in overrides]
     if both:
         raise ConfigError(f"sweep: {both[0]} is given by both --set and --sweep; pass one")
     unused = UNUSED_BY_ALGO.get(cfg.algo, ())
-    for k in sweep:
+    for k in sweep_fields(sweep):
         if k in unused:
             raise ConfigError(f"sweep: --algo {cfg.algo} does not use {k}, so its runs would be identical")
     for k in overrides:
@@ -340,8 +342,8 @@ def setup(args):
         if args.config_file is not None:
             raise ConfigError("config: --resume continues a run with its own config; drop --config")
         out = args.resume
-        cfg, preset, specs = load_run(out)
-        refuse_conflicts(args, out, cfg, preset, specs)
+        cfg, preset, specs, sweep = _load_run(out)
+        refuse_conflicts(args, out, cfg, preset, specs, sweep)
         env = _make_env(cfg.env)
     else:
         if args.out is None and not args.print_config:
@@ -353,17 +355,17 @@ def setup(args):
             for flag in ("env", "algo", "preset"):
                 if getattr(args, flag) is not None:
                     raise ConfigError(f"config: --{flag} cannot be combined with --config, whose file gives it")
-            cfg, preset, saved = load_saved_config(args.config_file, "config",
-                                                   "--config needs a config.json written by this program")
+            cfg, preset, saved, saved_sweep = load_saved_config(
+                args.config_file, "config", "--config needs a config.json written by this program")
             env = _make_env(cfg.env)
             cfg = cfg.replace(**overrides)
             if args.seeds is None and not args.sweeps:
-                specs = saved
+                specs, sweep = saved, saved_sweep
             else:
                 seeds = (parse_seeds(seeds_text) if args.seeds is not None
                          else list(dict.fromkeys(s.seed for s in saved)))
-                specs = make_specs(seeds, sweep or _saved_sweep(saved))
-            sweep = _saved_sweep(specs)
+                sweep = sweep or saved_sweep
+                specs = make_specs(seeds, sweep)
         else:
             preset = args.preset or DEFAULTS["preset"]
             env = _make_env(args.env or DEFAULTS["env"])
@@ -371,7 +373,7 @@ def setup(args):
                               episode_length=env.episode_length)
             specs = make_specs(parse_seeds(seeds_text), sweep)
         check_sweep(cfg, overrides, sweep)
-    return Experiment(cfg, specs, env), out, preset  # the Experiment validates before anything compiles
+    return Experiment(cfg, specs, env, sweep), out, preset  # the Experiment validates before anything compiles
 
 
 def run_record(exp, preset: str, argv) -> dict:
@@ -380,7 +382,7 @@ def run_record(exp, preset: str, argv) -> dict:
 
     specs = exp.specs
     return dict(config=exp.cfg.to_dict(), runs=[s.as_dict() for s in specs], preset=preset,
-                seeds=list(dict.fromkeys(s.seed for s in specs)), sweep=_saved_sweep(specs),
+                seeds=list(dict.fromkeys(s.seed for s in specs)), sweep=exp.sweep,
                 command=["python", "-m", "experiments.train", *argv], versions=versions(), git=git_record(),
                 device=str(jax.devices()[0].device_kind))
 

@@ -57,35 +57,49 @@ def parse_seeds(text: str) -> list[int]:
 
 
 def parse_sweep(items: list[str]) -> dict[str, list[float]]:
-    """`field=v1,v2,...` strings -> {field: values}; only traced fields can be swept."""
+    """`field=v1,v2,...` strings -> {field: values}; only traced fields can be swept.
+
+    `field1,field2=v1,v2,...` ties fields: they take the same value in every run (e.g. beta_g and beta_l swept
+    together), keyed by "field1,field2". Separate --sweep items are crossed.
+    """
     sweep: dict[str, list[float]] = {}
+    seen: set[str] = set()
     for item in items:
         if "=" not in item:
             raise ConfigError(f"sweep: expected field=v1,v2,..., got {item!r}")
-        field, _, vals = item.partition("=")
-        field = field.strip()
-        if field not in TRACED_FIELDS:
-            known = {f.name for f in dataclasses.fields(Config)}
-            what = "is static (it shapes the compiled program)" if field in known else "is not a config field"
-            raise ConfigError(f"sweep: {field!r} {what}; sweepable fields: {', '.join(TRACED_FIELDS)}")
-        if field in sweep:
-            raise ConfigError(f"sweep: {field!r} given twice")
+        group, _, vals = item.partition("=")
+        fields = [f.strip() for f in group.split(",")]
+        for field in fields:
+            if field not in TRACED_FIELDS:
+                known = {f.name for f in dataclasses.fields(Config)}
+                what = "is static (it shapes the compiled program)" if field in known else "is not a config field"
+                raise ConfigError(f"sweep: {field!r} {what}; sweepable fields: {', '.join(TRACED_FIELDS)}")
+            if field in seen:
+                raise ConfigError(f"sweep: {field!r} given twice")
+            seen.add(field)
+        name = ",".join(fields)
         try:
             values = [float(v) for v in vals.split(",")]
         except ValueError:
-            raise ConfigError(f"sweep: {field} needs comma-separated numbers, got {vals!r}") from None
+            raise ConfigError(f"sweep: {name} needs comma-separated numbers, got {vals!r}") from None
         if not values or any(not math.isfinite(v) for v in values):
-            raise ConfigError(f"sweep: {field} needs finite numbers, got {vals!r}")
+            raise ConfigError(f"sweep: {name} needs finite numbers, got {vals!r}")
         if len(set(values)) != len(values):
-            raise ConfigError(f"sweep: {field} repeats a value in {vals!r} (the runs would be identical)")
-        sweep[field] = values
+            raise ConfigError(f"sweep: {name} repeats a value in {vals!r} (the runs would be identical)")
+        sweep[name] = values
     return sweep
 
 
+def sweep_fields(sweep: dict[str, list[float]]) -> list[str]:
+    """Every swept field, tied groups split: {"beta_g,beta_l": ...} -> ["beta_g", "beta_l"]."""
+    return [f for group in sweep for f in group.split(",")]
+
+
 def make_specs(seeds: list[int], sweep: dict[str, list[float]]) -> list[RunSpec]:
-    fields = list(sweep)
-    combos = list(itertools.product(*(sweep[f] for f in fields))) if fields else [()]
-    return [RunSpec(seed, tuple(zip(fields, combo))) for combo in combos for seed in seeds]
+    groups = list(sweep)
+    combos = list(itertools.product(*(sweep[g] for g in groups))) if groups else [()]
+    return [RunSpec(seed, tuple((f, v) for g, v in zip(groups, combo) for f in g.split(",")))
+            for combo in combos for seed in seeds]
 
 
 def available_host_memory() -> int:
@@ -117,8 +131,13 @@ def _stack(trees):
 class Experiment:
     """Everything of one batched run that is fixed before the first epoch."""
 
-    def __init__(self, cfg: Config, specs: list[RunSpec], env: MetaEnv | None = None):
+    def __init__(self, cfg: Config, specs: list[RunSpec], env: MetaEnv | None = None,
+                 sweep: dict[str, list[float]] | None = None):
+        """sweep: the sweep the specs were made from (`parse_sweep`'s form, tied fields grouped); by default
+        each swept field of the specs on its own."""
         self.env = env if env is not None else make_env(cfg.env)
+        self.sweep = sweep if sweep is not None else {
+            k: list(dict.fromkeys(dict(s.swept)[k] for s in specs)) for k, _ in specs[0].swept}
         validate(cfg, self.env)
         for spec in specs:
             validate(cfg.replace(**dict(spec.swept)), self.env)

@@ -159,6 +159,20 @@ def test_help_lists_the_choices_of_env_algo_and_preset():
     assert usage.startswith("usage: python -m experiments.train [-h]") and "\\" not in usage
 
 
+def test_a_tied_sweep_gives_its_fields_one_value_per_run_crossed_with_the_rest(tmp_path, capsys):
+    from globex_jax.run import make_specs, parse_sweep
+
+    sweep = parse_sweep(["beta_g,beta_l=0.01,4", "c_mi=0,0.1"])
+    assert sweep == {"beta_g,beta_l": [0.01, 4.0], "c_mi": [0.0, 0.1]}
+    specs = make_specs([7], sweep)
+    assert [dict(s.swept) for s in specs] == [
+        {"beta_g": 0.01, "beta_l": 0.01, "c_mi": 0.0}, {"beta_g": 0.01, "beta_l": 0.01, "c_mi": 0.1},
+        {"beta_g": 4.0, "beta_l": 4.0, "c_mi": 0.0}, {"beta_g": 4.0, "beta_l": 4.0, "c_mi": 0.1}]
+    assert main([*TINY, "--sweep", "beta_g,beta_l=0.01,4", "--seeds", "1,2", "--print-config"]) == 0
+    printed = json.loads(capsys.readouterr().out)
+    assert printed["sweep"] == {"beta_g,beta_l": [0.01, 4.0]} and len(printed["runs"]) == 4
+
+
 def test_progress_shows_mean_and_range_over_runs():
     assert progress_returns([-12.345]) == "-12.35"
     assert progress_returns([-10.0, -14.0, -12.0]) == "mean -12.00 [-14.00, -10.00]"
