@@ -1,0 +1,72 @@
+#!/usr/bin/env bash
+# The point robots on one GPU: the KL-weight calibration (seeds 100-102), then GLOBEX against PEARL over seeds 0-4
+# with the chosen weights on point-robot (eval_belief reset and chain), point-robot-xy and sparse-point-robot.
+#
+#   bash scripts/gpu_point_robot.sh OUT_DIR            # both phases
+#   PHASE=compare BG=4 BP=1 bash scripts/gpu_point_robot.sh OUT_DIR   # the comparison alone, weights given
+#
+# Every group is one vmapped program (seeds x sweep values); the programs of a phase run side by side, each its
+# own process. PRESET (cpu) and EPOCHS (the preset's) set the schedule, EXTRA adds flags to every run, LIMIT (s)
+# bounds each phase: a run still going then gets SIGTERM, which checkpoints it, and a second call with the same
+# RUNS on the same machine resumes it. The run directories (checkpoints only for the point-robot pair, for Fig. 3
+# and the probe) come back as OUT_DIR/point-robot-runs.tar.gz.
+set -u
+OUT=${1:-${OUT:-runs/gpu}}; RUNS=${RUNS:-runs/pr}; PRESET=${PRESET:-cpu}; PHASE=${PHASE:-all}
+mkdir -p "$OUT" "$RUNS"
+source scripts/gpu_env.sh || exit 1
+CACHE=$RUNS/xla-cache
+epochs=(); [ -n "${EPOCHS:-}" ] && epochs=(--epochs "$EPOCHS")
+
+train() {  # name, flags...: a fresh run, or a resume of a stopped one
+  local name=$1; shift
+  local dir=$RUNS/$name
+  if [ -f "$dir/summary.json" ]; then echo "$name: done"; return; fi
+  if [ -d "$dir/checkpoints" ]; then
+    cmd=(python3 -m experiments.train --resume "$dir" --compile-cache "$CACHE" --quiet)
+  else
+    cmd=(python3 -m experiments.train --preset "$PRESET" "${epochs[@]}" --out "$dir" --overwrite --compile-cache "$CACHE"
+         --quiet ${EXTRA:-} "$@")
+  fi
+  local t0; t0=$(date +%s)
+  timeout -s TERM "${LIMIT:-480}" "${cmd[@]}" > "$OUT/$name.log" 2>&1
+  echo "$name: rc $? after $(( $(date +%s) - t0 )) s"
+}
+
+choose() {  # run dir, field: the value with the best mean over seeds of the last-10 mean
+  python3 - "$RUNS/$1" "$2" <<'PY'
+import json, sys, collections
+runs = json.load(open(sys.argv[1] + "/summary.json"))["runs"]
+by = collections.defaultdict(list)
+for r in runs:
+    by[r[sys.argv[2]]].append(r["final_performance"])
+means = {v: sum(x) / len(x) for v, x in by.items()}
+for v, m in sorted(means.items()):
+    print(f"{sys.argv[1]}: {sys.argv[2]}={v:g}: last-10 mean over seeds {m:.3f}", file=sys.stderr)
+print(f"{max(means, key=means.get):g}")
+PY
+}
+
+if [ "$PHASE" != compare ]; then
+  train cal-globex --env point-robot --algo globex --seeds 100,101,102 --sweep beta_g,beta_l=0.01,1,4,10 &
+  train cal-pearl --env point-robot --algo pearl --seeds 100,101,102 --sweep beta_g=0.01,0.1,1,4,10 &
+  wait
+  BG=$(choose cal-globex beta_g) || exit 1
+  BP=$(choose cal-pearl beta_g) || exit 1
+fi
+echo "chosen: GLOBEX beta_g = beta_l = $BG; PEARL beta_g = $BP" | tee "$OUT/chosen.txt"
+S=0,1,2,3,4
+for env in point-robot point-robot-xy sparse-point-robot; do
+  train "globex-$env" --env "$env" --algo globex --seeds $S --set beta_g="$BG" --set beta_l="$BG" &
+  train "pearl-$env" --env "$env" --algo pearl --seeds $S --set beta_g="$BP" &
+done
+train globex-point-robot-chain --env point-robot --algo globex --seeds $S --set beta_g="$BG" --set beta_l="$BG" \
+  --set eval_belief=chain &
+train pearl-point-robot-chain --env point-robot --algo pearl --seeds $S --set beta_g="$BP" --set eval_belief=chain &
+wait
+excl=(--exclude=xla-cache)
+for d in "$RUNS"/*/; do
+  n=$(basename "$d")
+  case $n in globex-point-robot|pearl-point-robot) ;; *) excl+=(--exclude="$RUNS/$n/checkpoints") ;; esac
+done
+tar -czf "$OUT/point-robot-runs.tar.gz" "${excl[@]}" "$RUNS"
+ls -la "$OUT"
