@@ -9,6 +9,7 @@ from envs.base import MetaEnv
 # name -> "module:Class"; MJX modules import lazily so the point robots need no MuJoCo compile.
 _ENVS: dict[str, str] = {
     "point-robot": "envs.point_robot:PointRobot",
+    "point-robot-xy": "envs.point_robot:PointRobotXY",  # point-robot observing (x, y) only
     "sparse-point-robot": "envs.point_robot:SparsePointRobot",
     "point-robot-oracle": "envs.point_robot:OraclePointRobot",  # diagnostic: goal in the obs
     "cheetah-vel": "envs.cheetah:CheetahVel",

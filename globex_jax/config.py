@@ -180,6 +180,7 @@ _POINT = dict(
 
 PAPER: dict[str, dict[str, Any]] = {
     "point-robot": dict(_POINT),
+    "point-robot-xy": dict(_POINT),
     "sparse-point-robot": dict(_POINT, gamma=0.9),
     "point-robot-oracle": dict(_POINT),  # the diagnostic upper bound: point-robot with the goal observed
     "cheetah-vel": dict(
@@ -230,7 +231,8 @@ CPU_SIZES: dict[str, Any] = dict(
     meta_batch=4,
     grad_steps_per_epoch=500,
 )
-CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100, "point-robot-oracle": 100}
+CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "point-robot-xy": 100, "sparse-point-robot": 100,
+                              "point-robot-oracle": 100}
 # On the point robots the `cpu` preset keeps the paper's meta_batch of 16 tasks and halves the rows per task
 # instead: over three seeds and 100 epochs this beat meta_batch 4 x batch 64 on every seed (last-10 mean -13.9
 # against -17.3; BENCHMARKS.md, sixth round), for about 1.5x the epoch time.
