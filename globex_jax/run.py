@@ -11,7 +11,7 @@ import dataclasses
 import itertools
 import math
 import time
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -84,6 +84,22 @@ def make_specs(seeds: list[int], sweep: dict[str, list[float]]) -> list[RunSpec]
     return [RunSpec(seed, tuple(zip(fields, combo))) for combo in combos for seed in seeds]
 
 
+class SeedKeys(NamedTuple):
+    """The independent key streams of one seed: the task banks, the run (init, then the epochs), and the
+    chained evaluation (eval_belief=chain), which runs beside the epochs and must not consume the run's keys."""
+
+    tasks: jax.Array
+    run: jax.Array
+    chain: jax.Array
+
+
+def seed_keys(seed: int) -> SeedKeys:
+    """One split of PRNGKey(seed). Under threefry partitionable fold_in(k, i) == split(k, n)[i], so a key
+    folded from the seed's key (as the task banks' once was, fold_in(k, 1)) is one of the keys init splits from
+    the same key; keys from one split are siblings, and every key below one of them differs from the others'."""
+    return SeedKeys(*jax.random.split(jax.random.PRNGKey(seed), 3))
+
+
 def _placed(tree):
     """ShapeDtypeStructs of `tree` on the default device, committed to it."""
     device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
@@ -120,13 +136,9 @@ class Experiment:
     def _init_args(self):
         """Task banks are sampled on the host per seed with their own key; the rest of init is one jitted vmap."""
         cfg = self.cfg
-        banks = [
-            self.env.task_banks(jax.random.fold_in(jax.random.PRNGKey(s.seed), 1), cfg.num_train_tasks,
-                                cfg.num_test_tasks)
-            for s in self.specs
-        ]
-        keys = jnp.stack([jax.random.PRNGKey(s.seed) for s in self.specs])
-        return keys, _stack([b[0] for b in banks]), _stack([b[1] for b in banks])
+        keys = [seed_keys(s.seed) for s in self.specs]
+        banks = [self.env.task_banks(k.tasks, cfg.num_train_tasks, cfg.num_test_tasks) for k in keys]
+        return jnp.stack([k.run for k in keys]), _stack([b[0] for b in banks]), _stack([b[1] for b in banks])
 
     def init_state(self) -> TrainState:
         return self._init(*self._init_args())

@@ -16,6 +16,7 @@ jax.config.update("jax_persistent_cache_min_compile_time_secs", 1.0)
 
 from envs.registry import make_env  # noqa: E402
 from globex_jax.config import Hyper, make_config  # noqa: E402
+from globex_jax.run import seed_keys  # noqa: E402
 from globex_jax.trainer import Trainer  # noqa: E402
 
 
@@ -30,11 +31,12 @@ class TinySetup:
     def __init__(self, algo="globex", **overrides):
         self.cfg, self.env = tiny_config(algo=algo, **overrides)
         self.trainer = Trainer(self.cfg, self.env)
-        key = jax.random.PRNGKey(0)
+        keys = seed_keys(0)  # as a run of seed 0 derives them (globex_jax/run.py)
         self.train_tasks, self.test_tasks = self.env.task_banks(
-            jax.random.fold_in(key, 1), self.cfg.num_train_tasks, self.cfg.num_test_tasks
+            keys.tasks, self.cfg.num_train_tasks, self.cfg.num_test_tasks
         )
-        self.state = jax.jit(self.trainer.init)(key, self.train_tasks, self.test_tasks)
+        self.init_key = keys.run
+        self.state = jax.jit(self.trainer.init)(keys.run, self.train_tasks, self.test_tasks)
         self.hyper = Hyper.from_config(self.cfg)
         self.update = jax.jit(self.trainer.update)
         self.write = jax.jit(self.trainer.write)  # writes the pending collection: init's is epoch 0's

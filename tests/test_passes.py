@@ -214,7 +214,7 @@ def test_initial_rows_fill_every_training_task(tiny):
         np.testing.assert_array_equal(first[task].nonzero()[0], np.arange(I) * H)
     assert int(state.env_steps) == n * I * H
     # The same rows as the initial collection alone, with the key init gives it.
-    k_params, k_initial = jax.random.split(jax.random.PRNGKey(0), 4)[:2]
+    k_params, k_initial = jax.random.split(setup.init_key, 4)[:2]
     ref = jax.jit(lambda p, tt, k: reference_initial(t, p, tt, k))(t.nets.init(k_params), setup.train_tasks, k_initial)
     _close(jax.tree.map(lambda a: a[:, : I * H], state.rl.data), ref, "initial rows in the RL buffer")
 

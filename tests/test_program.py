@@ -65,3 +65,61 @@ def test_jitted_epoch_rejects_implicit_transfers(cfg_env):
     with pytest.raises(Exception, match="(?i)transfer"):
         with jax.transfer_guard("disallow"):
             exp._compiled(states, exp.hyper, np.int32(0))  # a host numpy scalar is an implicit transfer
+
+
+def _descendants(key, depth, width=8):
+    """Every key `depth` levels or fewer below `key` by split (under threefry partitionable split(k, n)[i] ==
+    fold_in(k, i) for any n, so indices below `width` cover every split into at most `width` keys)."""
+    out, level = [], [key]
+    for _ in range(depth):
+        level = [jax.random.fold_in(k, i) for k in level for i in range(width)]
+        out += level
+    return {_key(k) for k in out}
+
+
+def _key(k):
+    """A raw uint32 key as a hashable tuple."""
+    return tuple(np.asarray(k).tolist())
+
+
+def test_task_bank_keys_are_a_stream_of_their_own():
+    """The task banks, the run (init, collection, training) and the chained evaluation draw from siblings of one
+    split of PRNGKey(seed), so no task-bank key is a key the run uses. The old derivation, fold_in(PRNGKey(seed),
+    1), was init's collection key, and its train and test keys were training tasks 0 and 1's initial-episode
+    keys."""
+    from globex_jax.run import seed_keys
+
+    assert jax.config.jax_threefry_partitionable  # the property the collisions came from
+    seed = 0
+    keys = seed_keys(seed)
+    k_train, k_test = jax.random.split(keys.tasks)  # MetaEnv.task_banks
+    bank_keys = {_key(k) for k in (keys.tasks, k_train, k_test)}
+    # The collisions the issue named, now gone: init's collection key, and training tasks 0 and 1's initial
+    # episode keys (init: k_params, k_collect, k_first, key = split(run, 4); per task split(k_collect, N)).
+    k_collect = jax.random.split(keys.run, 4)[1]
+    assert _key(keys.tasks) != _key(k_collect)
+    initial = jax.random.split(k_collect, 3)
+    assert {_key(initial[0]), _key(initial[1])}.isdisjoint({_key(k_train), _key(k_test)})
+    # And none of them is any key the run or the chained evaluation can derive three splits deep.
+    for stream in (keys.run, keys.chain):
+        used = _descendants(stream, 3) | {_key(stream)}
+        assert bank_keys.isdisjoint(used)
+    # The same check catches the old derivation.
+    old = jax.random.fold_in(jax.random.PRNGKey(seed), 1)
+    assert _key(old) in _descendants(jax.random.PRNGKey(seed), 3)
+
+
+def test_test_tasks_are_the_same_across_algorithms_and_sweeps_and_differ_from_training_tasks():
+    seed = 3
+    banks = []
+    for algo, sweep in (("globex", {}), ("pearl", {}), ("globex", {"c_mi": [0.0, 0.5]})):
+        cfg, env = tiny_config(algo=algo, num_test_tasks=4)
+        exp = Experiment(cfg, make_specs([seed], sweep), env)
+        _, train, test = exp._init_args()
+        for r in range(len(exp.specs)):  # every sweep member of the seed
+            banks.append((np.asarray(train.goal[r]), np.asarray(test.goal[r])))
+    for train, test in banks[1:]:
+        np.testing.assert_array_equal(test, banks[0][1])
+        np.testing.assert_array_equal(train, banks[0][0])
+    train, test = banks[0]
+    assert np.linalg.norm(train[:, None] - test[None], axis=-1).min() > 1e-3  # no test goal is a training goal
