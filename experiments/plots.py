@@ -17,14 +17,19 @@ def _run_label(row: dict, swept: list[str]) -> str:
 
 
 def learning_curve(rows: list[dict], swept: list[str], path: str, title: str) -> None:
-    """adapt_return against env steps, one line per run (seed and swept values)."""
+    """adapt_return against env steps, one line per run (seed and swept values); with eval_belief=chain the
+    chained protocol's adapt_return dashed beside it in the same colour."""
     runs: dict[str, list[dict]] = defaultdict(list)
     for row in rows:
         runs[_run_label(row, swept)].append(row)
     fig, ax = plt.subplots(figsize=(6, 4))
     for label, rs in runs.items():
         rs = sorted(rs, key=lambda r: r["epoch"])
-        ax.plot([r["env_steps"] for r in rs], [r["adapt_return"] for r in rs], label=label)
+        steps = [r["env_steps"] for r in rs]
+        (line,) = ax.plot(steps, [r["adapt_return"] for r in rs], label=label)
+        if "adapt_return_chain" in rs[0]:
+            ax.plot(steps, [r["adapt_return_chain"] for r in rs], ls="--", color=line.get_color(),
+                    label=f"{label} (chain)")
     ax.set_xlabel("env steps collected for training")
     ax.set_ylabel("adapt_return (test tasks)")
     ax.set_title(title)

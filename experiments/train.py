@@ -212,7 +212,8 @@ class StopSignal:
 
 def results_table(summary: dict) -> str:
     swept = summary["swept_fields"]
-    head = ["seed"] + swept + ["final adapt_return", "last-10 mean", "env steps", "epochs"]
+    head = ["seed"] + swept + [f"final adapt_return ({summary['eval_belief']})", "last-10 mean", "env steps",
+                               "epochs"]
     lines = [" | ".join(head), " | ".join("---" for _ in head)]
     for r in summary["runs"]:
         cells = [str(r["seed"])] + [f"{r[k]:g}" for k in swept]
@@ -390,11 +391,10 @@ def write_summary(exp, out: str, preset: str, states, rows_all: list[dict], timi
     for spec in specs:
         mine = [row for row in rows_all if row["seed"] == spec.seed
                 and all(row[k] == v for k, v in spec.swept)]
-        last10 = [row["adapt_return"] for row in mine[-10:]]
-        runs.append(dict(spec.as_dict(), final_adapt_return=mine[-1]["adapt_return"],
-                         final_performance=sum(last10) / len(last10), env_steps=mine[-1]["env_steps"],
+        runs.append(dict(spec.as_dict(), **exp.finals(mine), env_steps=mine[-1]["env_steps"],
                          epochs=mine[-1]["epoch"], evictions=mine[-1]["evictions"]))
-    summary = dict(env=cfg.env, algo=cfg.algo, preset=preset, swept_fields=swept, runs=runs, **timing,
+    summary = dict(env=cfg.env, algo=cfg.algo, preset=preset, eval_belief=cfg.eval_belief, swept_fields=swept,
+                   runs=runs, **timing,
                    plots=[os.path.basename(p) for p in plot_paths])
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

@@ -19,6 +19,7 @@ PRESETS = ("paper", "cpu", "tiny")
 LOCAL_PRIORS = ("previous", "normal")
 LOCAL_INITS = ("encoder_zero", "normal")
 MI_NEGATIVES = ("all_pairs", "other_tasks")
+EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
 
 TRACED_FIELDS = (
@@ -98,6 +99,9 @@ class Config:
     lr_mi: float = 3e-4
     # evaluation
     exploration_episodes: int = 2
+    # reset: every test task explores from the prior; chain: the authors' protocol, each test task from the
+    # previous one's posterior (run beside the epochs, reported as *_chain metrics; SPEC section 4)
+    eval_belief: str = "reset"
     # switches; None means "the environment's default" (SPEC section 5)
     use_next_obs_in_context: bool | None = None
     local_prior: str = "previous"
@@ -359,7 +363,7 @@ def validate(cfg: Config, env: Any) -> None:
         bad("tau", f"must be in (0, 1], got {cfg.tau}")
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
-        matmul_precision=MATMUL_PRECISIONS,
+        eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:

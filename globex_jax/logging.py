@@ -85,5 +85,6 @@ def _replace(path: str, text: str) -> None:
 
 _METRIC_KEYS = {
     "adapt_return", "adapt_return_std", "explore_return", "grad_steps", "evictions",
+    "adapt_return_chain", "adapt_return_std_chain", "explore_return_chain",
     "loss/q", "loss/v", "loss/policy", "loss/transition", "loss/kl_g", "loss/kl_l", "loss/mi", "loss/club",
 }

@@ -93,8 +93,8 @@ def layout(D: int, P: int, Q: int, T: int, E: int, N: int = 0, I: int = 0):
 
 def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_slots: int, num_test: int,
                 initial_slots: int = 0):
-    """passes(params, train_tasks, test_tasks, k_collect, k_eval[, k_initial]) -> (Collected, per-test-task
-    results[, initial rows]).
+    """passes(params, train_tasks, test_tasks, k_collect, k_eval[, k_initial][, explore_belief=(mu, var)]) ->
+    (Collected, per-test-task results[, initial rows]).
 
     The results are Algorithm 2's per test task; `make_evaluate` is this with tasks_per_epoch == 0, where
     Collected holds zero-size arrays and train_tasks and k_collect give nothing else. With num_test == 0 there
@@ -102,6 +102,9 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
     are of one kind (no evaluation part, or nothing else), the episode flags are static. With
     initial_slots I > 0, passes takes k_initial too and also returns the initial collection: I prior
     episodes of every training task, rows [N, I * H, ...] (the episodes of a task one after another).
+    explore_belief: the z_g distribution (mu, var), each [T, L], that each test task's exploration episodes
+    sample from; None is the prior, Algorithm 2's reset (eval_belief=chain passes the previous test task's
+    posterior, globex_jax/evaluate.py).
     """
     cfg, env = agent.cfg, agent.env
     D, P, Q, T, I = tasks_per_epoch, prior_slots, posterior_slots, num_test, initial_slots
@@ -110,7 +113,7 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
     episode = episode_fn(agent)
     O, A, C = env.obs_size, env.action_size, agent.nets.context_size
 
-    def passes(params, train_tasks, test_tasks, k_collect, k_eval, k_initial=None):
+    def passes(params, train_tasks, test_tasks, k_collect, k_eval, k_initial=None, explore_belief=None):
         N = num_tasks(train_tasks) if I else 0
         B, lay = layout(D, P, Q, T, E, N, I)
         k_draw, k_passes = jax.random.split(k_collect)
@@ -151,6 +154,9 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
             if T:  # z_g of each test task: the posterior of its exploration data (the prior before pass 1)
                 ctx = transition_context(explored, agent.use_next_obs)
                 mu_t, var_t = product_of_gaussians(*agent.nets.enc_g.apply(params["enc_g"], ctx), mask=explored_valid)
+                if explore_belief is not None:  # pass 1 explores from the given belief, not the prior
+                    mu_t = jnp.where(phase == 0, explore_belief[0], mu_t)
+                    var_t = jnp.where(phase == 0, explore_belief[1], var_t)
                 mu, var = jnp.concatenate([mu, mu_t]), jnp.concatenate([var, var_t])
             mu, var = jnp.concatenate([mu, jnp.zeros((1, L))]), jnp.concatenate([var, jnp.ones((1, L))])  # the prior
             mu, var = mu[lay_p["zg"]], var[lay_p["zg"]]

@@ -20,7 +20,12 @@ import numpy as np
 from envs.base import MetaEnv
 from envs.registry import make_env
 from globex_jax.config import LOSS_NAMES, TRACED_FIELDS, Config, ConfigError, Hyper, validate
+from globex_jax.evaluate import summarize
 from globex_jax.trainer import Trainer, TrainState, is_eval_epoch
+
+CHAIN_SUFFIX = "_chain"
+# The metrics of the chained evaluation (eval_belief=chain), beside the epoch's own evaluation's.
+CHAIN_KEYS = tuple(k + CHAIN_SUFFIX for k in ("adapt_return", "adapt_return_std", "explore_return"))
 
 
 class NonFiniteError(RuntimeError):
@@ -132,6 +137,18 @@ class Experiment:
 
         self._epoch = jax.jit(epoch, donate_argnums=0)
         self._init = jax.jit(jax.vmap(self.trainer.init))
+        # eval_belief=chain: the chained evaluation is sequential over test tasks, so it is a program of its
+        # own, run after each evaluation epoch's program (the epoch's own, reset, evaluation runs as always),
+        # with keys from a stream of its own, so that it leaves the training and the reset metrics unchanged.
+        self._chain = None
+        if cfg.eval_belief == "chain":
+            self.chain_keys = jnp.stack([seed_keys(s.seed).chain for s in specs])
+            self._chain = jax.jit(jax.vmap(self._chained_summary, in_axes=(0, 0, 0, None)))
+        self._chain_compiled: Callable | None = None
+
+    def _chained_summary(self, params, test_tasks, chain_key, epoch_idx):
+        results = self.trainer.evaluate_chained(params, test_tasks, jax.random.fold_in(chain_key, epoch_idx))
+        return summarize(results, CHAIN_SUFFIX)
 
     def _init_args(self):
         """Task banks are sampled on the host per seed with their own key; the rest of init is one jitted vmap."""
@@ -148,25 +165,34 @@ class Experiment:
         return _placed(jax.eval_shape(self._init, *self._init_args()))
 
     def compile(self, states: TrainState) -> float:
-        """Compile the epoch once, ahead of time. Returns the compile seconds."""
+        """Compile the epoch (and the chained evaluation) once, ahead of time. Returns the compile seconds."""
         if self._compiled is None:
             t0 = time.perf_counter()
             # Lowered against explicit placements, not the arrays' own: init's arrays are uncommitted and
             # restored ones committed, and the two lower to different programs with different float results.
             self._compiled = self._epoch.lower(_placed(states), self.hyper, jnp.int32(0)).compile()
+            if self._chain is not None:
+                self._chain_compiled = self._chain.lower(_placed(states.params), _placed(states.test_tasks),
+                                                         self.chain_keys, jnp.int32(0)).compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
     def epoch(self, states: TrainState, epoch_idx: int):
-        """Run one compiled epoch with no implicit host transfers; returns (states, host metrics)."""
+        """Run one compiled epoch with no implicit host transfers; returns (states, host metrics).
+
+        With eval_belief=chain an evaluation epoch also runs the chained evaluation on the epoch's final
+        parameters (those its own evaluation used), adding the *_chain metrics.
+        """
         self.compile(states)
         ep = jax.device_put(np.int32(epoch_idx))
         with jax.transfer_guard("disallow"):
             states, metrics = self._compiled(states, self.hyper, ep)
+            if self._chain is not None and is_eval_epoch(epoch_idx, self.cfg):
+                chained = self._chain_compiled(states.params, states.test_tasks, self.chain_keys, ep)
+                metrics = dict(metrics, **chained)
         # Wait in short sleeps rather than inside one blocking call, so that Python runs a signal handler
         # (an interrupted run's acknowledgement, or a second signal's stop) while the device works.
-        done = jax.tree.leaves(metrics)[0]
-        while not done.is_ready():
+        while not all(x.is_ready() for x in jax.tree.leaves(metrics)):
             time.sleep(0.01)
         return states, jax.device_get(metrics)
 
@@ -200,11 +226,28 @@ class Experiment:
                 adapt_return_std=float(metrics["adapt_return_std"][r]),
                 explore_return=float(metrics["explore_return"][r]),
             )
+            if self._chain is not None:
+                row.update({k: float(metrics[k][r]) for k in CHAIN_KEYS})
             for name in self.trainer.loss_names():
                 row[f"loss/{name}"] = float(metrics[f"loss/{name}"][r])
             row["evictions"] = int(metrics["evictions"][r])
             out.append(row)
         return out
+
+    def finals(self, rows: list[dict[str, Any]]) -> dict[str, float]:
+        """One run's final adapt_return and final performance (the mean over its last 10 evaluations, SPEC
+        section 4) under the protocol eval_belief selects; under chain, each protocol's too, suffixed _reset
+        and _chain (the epoch's own evaluation is the reset protocol's)."""
+
+        def final(key):
+            last10 = [row[key] for row in rows[-10:]]
+            return dict(final_adapt_return=rows[-1][key], final_performance=sum(last10) / len(last10))
+
+        if self._chain is None:
+            return final("adapt_return")
+        reset, chain = final("adapt_return"), final("adapt_return" + CHAIN_SUFFIX)
+        return dict(chain, **{k + "_reset": v for k, v in reset.items()},
+                    **{k + CHAIN_SUFFIX: v for k, v in chain.items()})
 
     def trajectories(self, states: TrainState, n_tasks: int = 4):
         """Evaluation rollouts of the first test tasks of run 0, for plots."""

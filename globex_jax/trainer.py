@@ -30,7 +30,7 @@ from globex_jax.distributions import (
     product_of_gaussians,
     tanh_gaussian_sample,
 )
-from globex_jax.evaluate import make_evaluate, summarize
+from globex_jax.evaluate import make_chained_evaluate, make_evaluate, summarize
 from globex_jax.networks import Networks
 from globex_jax.passes import Collected, make_passes
 from globex_jax.replay import Buffer, transition_context
@@ -124,6 +124,9 @@ class Trainer:
         self.init_passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, 0, s.initial_slots)
         # Algorithm 2 on its own (the epoch runs it inside self.passes): for trajectory plots, probes and tests.
         self.evaluate = make_evaluate(self.agent)
+        # eval_belief=chain is sequential over test tasks: run beside the epochs (globex_jax/run.py), not in
+        # them.
+        self.evaluate_chained = make_chained_evaluate(self.agent)
 
     # ------------------------------------------------------------------ init
     def init(self, key: jax.Array, train_tasks, test_tasks) -> TrainState:

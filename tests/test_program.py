@@ -67,6 +67,33 @@ def test_jitted_epoch_rejects_implicit_transfers(cfg_env):
             exp._compiled(states, exp.hyper, np.int32(0))  # a host numpy scalar is an implicit transfer
 
 
+def test_chained_evaluation_runs_beside_the_epochs_and_leaves_them_unchanged(cfg_env):
+    """eval_belief=chain adds the chained protocol's metrics to every evaluation row; the epoch program, the
+    training and the epoch's own (reset) evaluation are those of eval_belief=reset, bit for bit."""
+    from globex_jax.run import CHAIN_KEYS
+
+    cfg, env = cfg_env
+    exps = {b: Experiment(cfg.replace(eval_belief=b), make_specs([0, 1], {}), env)
+            for b in ("reset", "chain")}
+    jaxprs = {b: str(jax.make_jaxpr(exp._epoch)(exp.abstract_state(), exp.hyper, np.int32(0)))
+              for b, exp in exps.items()}
+    assert jaxprs["reset"] == jaxprs["chain"]
+    rows = {b: _run(exp, 2) for b, exp in exps.items()}
+    assert len(rows["chain"]) == len(rows["reset"]) == 4
+    for reset, chain in zip(rows["reset"], rows["chain"]):
+        assert set(CHAIN_KEYS) <= set(chain) and not set(CHAIN_KEYS) & set(reset)
+        assert {k: v for k, v in chain.items() if k not in CHAIN_KEYS} == reset
+        assert all(np.isfinite(chain[k]) for k in CHAIN_KEYS)
+    mine = [r for r in rows["chain"] if r["seed"] == 1]
+    finals = exps["chain"].finals(mine)
+    assert finals["final_performance"] == finals["final_performance_chain"] == np.mean(
+        [r["adapt_return_chain"] for r in mine])
+    assert finals["final_performance_reset"] == np.mean([r["adapt_return"] for r in mine])
+    assert finals["final_adapt_return_reset"] == mine[-1]["adapt_return"]
+    assert exps["reset"].finals(mine) == dict(final_adapt_return=mine[-1]["adapt_return"],
+                                              final_performance=finals["final_performance_reset"])
+
+
 def _descendants(key, depth, width=8):
     """Every key `depth` levels or fewer below `key` by split (under threefry partitionable split(k, n)[i] ==
     fold_in(k, i) for any n, so indices below `width` cover every split into at most `width` keys)."""
@@ -109,11 +136,12 @@ def test_task_bank_keys_are_a_stream_of_their_own():
     assert _key(old) in _descendants(jax.random.PRNGKey(seed), 3)
 
 
-def test_test_tasks_are_the_same_across_algorithms_and_sweeps_and_differ_from_training_tasks():
+def test_test_tasks_are_the_same_across_algorithms_sweeps_and_protocols_and_differ_from_training_tasks():
     seed = 3
     banks = []
-    for algo, sweep in (("globex", {}), ("pearl", {}), ("globex", {"c_mi": [0.0, 0.5]})):
-        cfg, env = tiny_config(algo=algo, num_test_tasks=4)
+    for algo, sweep, belief in (("globex", {}, "reset"), ("pearl", {}, "reset"),
+                                ("globex", {"c_mi": [0.0, 0.5]}, "reset"), ("globex", {}, "chain")):
+        cfg, env = tiny_config(algo=algo, num_test_tasks=4, eval_belief=belief)
         exp = Experiment(cfg, make_specs([seed], sweep), env)
         _, train, test = exp._init_args()
         for r in range(len(exp.specs)):  # every sweep member of the seed

@@ -1,4 +1,5 @@
-"""The fused update: gradient routing, KL_l's stored predecessor, vCLUB's own step, and Algorithm 2."""
+"""The fused update: gradient routing, KL_l's stored predecessor, vCLUB's own step, and Algorithm 2 under both
+belief protocols."""
 
 import jax
 import jax.numpy as jnp
@@ -7,6 +8,8 @@ import numpy as np
 from globex_jax.config import LOSS_NAMES
 from globex_jax.distributions import kl_normal, product_of_gaussians
 from globex_jax.replay import transition_context
+from globex_jax.trainer import Trainer
+from tests.conftest import tiny_config
 
 NO_POISON = {n: 0.0 for n in LOSS_NAMES}
 
@@ -86,6 +89,71 @@ def test_evaluation_explores_with_prior_then_adapts_with_posterior(tiny):
         np.testing.assert_allclose(res["adapt_zg_var"][i], var, rtol=1e-4)
     assert res["adapt_return"].shape == (n,) and res["explore_return"].shape == (n, E)
     np.testing.assert_allclose(res["adapt_return"], np.asarray(res["adapt_transitions"].reward).sum(-1), rtol=1e-5)
+
+
+def _posterior(tr, params, res, i):
+    """The global posterior of test task i's exploration transitions, computed here from the encoder."""
+    ctx = transition_context(jax.tree.map(lambda x: x[i], res["explore_transitions"]), tr.use_next_obs)
+    return product_of_gaussians(*tr.nets.enc_g.apply(params["enc_g"], ctx.reshape(-1, ctx.shape[-1])))
+
+
+def _protocols(algo="globex", **overrides):
+    """Both protocols' evaluation of 4 test tasks with freshly initialised networks: (trainer, params, tasks,
+    {protocol: per-task results})."""
+    cfg, env = tiny_config(algo=algo, num_test_tasks=4, **overrides)
+    tr = Trainer(cfg, env)
+    params = tr.nets.init(jax.random.PRNGKey(0))
+    tasks = env.sample_tasks(jax.random.PRNGKey(1), cfg.num_test_tasks)
+    key = jax.random.PRNGKey(2)
+    return tr, params, tasks, dict(reset=jax.jit(tr.evaluate)(params, tasks, key),
+                                   chain=jax.jit(tr.evaluate_chained)(params, tasks, key))
+
+
+def test_exploration_z_g_is_drawn_from_the_prior_or_the_previous_test_task_s_posterior():
+    """eval_belief=reset: every test task's exploration episodes sample z_g from N(0, I). chain: test task 0's
+    from N(0, I), test task k's from test task k - 1's posterior, the one its adaptation episode sampled from.
+    Under both, a task's adaptation posterior is that of its own exploration transitions alone."""
+    tr, params, _, res = _protocols()
+    T, E, L = 4, tr.cfg.exploration_episodes, tr.cfg.latent_dim
+    prior = np.zeros((E, L)), np.ones((E, L))
+    for protocol, r in res.items():
+        assert r["explore_zg_mu"].shape == (T, E, L) and r["adapt_return"].shape == (T,), protocol
+        for k in range(T):
+            if protocol == "reset" or k == 0:
+                mu, var = prior
+            else:
+                mu = np.broadcast_to(r["adapt_zg_mu"][k - 1], (E, L))
+                var = np.broadcast_to(r["adapt_zg_var"][k - 1], (E, L))
+            np.testing.assert_array_equal(r["explore_zg_mu"][k], mu, err_msg=f"{protocol}, task {k}")
+            np.testing.assert_array_equal(r["explore_zg_var"][k], var, err_msg=f"{protocol}, task {k}")
+            post = _posterior(tr, params, r, k)
+            np.testing.assert_allclose(r["adapt_zg_mu"][k], post[0], rtol=1e-4, atol=1e-6)
+            np.testing.assert_allclose(r["adapt_zg_var"][k], post[1], rtol=1e-4)
+    # The posteriors are far enough from the prior that the chained beliefs differ from it.
+    assert np.abs(np.asarray(res["chain"]["adapt_zg_var"][:-1]) - 1.0).max() > 0.1
+
+
+def test_chained_exploration_episodes_act_on_the_previous_posterior():
+    """What the episodes ran on, not only what the passes recorded: with PEARL (no z_l) and the Fig. 10
+    ablation (the policy sees [mu, var] of z_g, not a sample) an evaluation episode of the point robot is a
+    deterministic function of its task and its z_g distribution, so chained test task k's exploration is an
+    episode run on test task k - 1's posterior."""
+    from envs.base import take_task
+    from globex_jax.rollout import make_episode_fn
+
+    tr, params, tasks, res = _protocols("pearl", sample_global_embedding=False)
+    episode = jax.jit(make_episode_fn(tr.agent, deterministic=True, auto_reset=False))
+    L = tr.cfg.latent_dim
+    for protocol, r in res.items():
+        for k in range(4):
+            belief = ((jnp.zeros(L), jnp.ones(L)) if protocol == "reset" or k == 0
+                      else (r["adapt_zg_mu"][k - 1], r["adapt_zg_var"][k - 1]))
+            ep = episode(params, take_task(tasks, k), jax.random.PRNGKey(9), *belief)
+            for e in range(tr.cfg.exploration_episodes):
+                np.testing.assert_allclose(r["explore_transitions"].action[k, e], ep.transitions.action,
+                                           rtol=1e-5, atol=1e-6, err_msg=f"{protocol}, task {k}")
+    actions = {p: np.asarray(r["explore_transitions"].action[1:]) for p, r in res.items()}
+    assert not np.allclose(actions["chain"], actions["reset"])
 
 
 def test_skipped_evaluation_leaves_the_training_trajectory_unchanged():
