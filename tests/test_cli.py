@@ -11,38 +11,116 @@ from experiments.train import main
 from tests.conftest import tiny_config
 
 
-def test_tiny_run_writes_outputs(tmp_path, capsys):
-    out = tmp_path / "run"
-    code = main(["--env", "point-robot", "--algo", "pearl", "--preset", "tiny", "--seeds", "0", "--epochs", "2",
-                 "--set", "grad_steps_per_epoch=3", "--out", str(out), "--quiet"])
-    assert code == 0
+TINY_RUN = ["--env", "point-robot", "--preset", "tiny", "--seeds", "0", "--epochs", "2", "--set",
+            "grad_steps_per_epoch=3", "--set", "num_test_tasks=4", "--quiet"]
+
+
+@pytest.fixture(scope="module")
+def tiny_runs(tmp_path_factory):
+    """Two tiny runs of one seed (so the same test tasks): PEARL under eval_belief=chain, GLOBEX under reset."""
+    root = tmp_path_factory.mktemp("runs")
+    runs = dict(pearl=root / "pearl", globex=root / "globex")
+    assert main([*TINY_RUN, "--algo", "pearl", "--set", "eval_belief=chain", "--out", str(runs["pearl"])]) == 0
+    assert main([*TINY_RUN, "--algo", "globex", "--out", str(runs["globex"])]) == 0
+    return runs
+
+
+def test_tiny_run_writes_outputs(tiny_runs, capsys):
+    out = tiny_runs["pearl"]
     for name in ("config.json", "metrics.jsonl", "metrics.csv", "summary.json", "learning_curve.png",
                  "trajectories.png"):
         assert os.path.getsize(out / name) > 0, name
     rows = [json.loads(line) for line in open(out / "metrics.jsonl")]
     assert [r["epoch"] for r in rows] == [1, 2]
     need = {"epoch", "seed", "env_steps", "grad_steps", "wall_s", "adapt_return", "adapt_return_std",
-            "explore_return", "loss/q", "loss/v", "loss/policy", "loss/kl_g", "evictions"}
+            "explore_return", "loss/q", "loss/v", "loss/policy", "loss/kl_g", "evictions",
+            "adapt_return_chain", "adapt_return_std_chain", "explore_return_chain"}
     assert need <= set(rows[0])
     assert rows[1]["grad_steps"] == 6
     cfg = json.load(open(out / "config.json"))
     assert cfg["config"]["algo"] == "pearl" and cfg["config"]["grad_steps_per_epoch"] == 3
     summary = json.load(open(out / "summary.json"))
-    assert summary["runs"][0]["final_adapt_return"] == rows[-1]["adapt_return"]
+    assert summary["eval_belief"] == "chain"
+    run = summary["runs"][0]  # the selected protocol's finals, and both protocols'
+    assert run["final_adapt_return"] == run["final_adapt_return_chain"] == rows[-1]["adapt_return_chain"]
+    assert run["final_adapt_return_reset"] == rows[-1]["adapt_return"]
+    assert run["final_performance_chain"] == pytest.approx(sum(r["adapt_return_chain"] for r in rows) / 2)
+    assert run["final_performance_reset"] == pytest.approx(sum(r["adapt_return"] for r in rows) / 2)
+    plain = json.load(open(tiny_runs["globex"] / "summary.json"))["runs"][0]
+    assert not any(k.endswith(("_chain", "_reset")) for k in plain)
     # The probe reads the same run back from its checkpoint: one table row per run, returns in the
     # point robot's range (each step scores between -6 and 0 inside the clipped [-5, 5] box).
     capsys.readouterr()
     assert probe_main([str(out), "--repeats", "1"]) == 0
     table = capsys.readouterr().out.strip().splitlines()
-    assert table[0].startswith(f"{out}: epoch 2, ") and table[1].startswith("| run | protocol | rays |")
+    assert table[0].startswith(f"{out}: epoch 2, 4 test tasks")
+    assert table[1].startswith("| run | protocol | chain | own adaptation | rays | no context |")
     cells = [c.strip() for c in table[3].strip("|").split("|")]
     assert cells[0] == "seed 0" and len(table) == 4
-    returns = [float(c) for c in cells[1:5]]
+    returns = [float(c) for c in cells[1:6]]
     assert all(-6 * 20 <= r <= 0 for r in returns), returns
-    assert 0 <= float(cells[5]) <= 2 * 2.0  # two end points, each at most 20 x 0.1 from the origin
+    assert 0 <= float(cells[6]) <= 2 * 2.0  # two end points, each at most 20 x 0.1 from the origin
     # An existing run directory is not overwritten by accident.
     assert main(["--preset", "tiny", "--out", str(out), "--quiet"]) == 2
     assert "already exists" in capsys.readouterr().err
+
+
+def test_probe_of_a_directory_that_is_not_a_run_is_one_line(tmp_path, capsys):
+    assert probe_main([str(tmp_path)]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "config.json not found" in err
+
+
+def test_fig3_draws_both_runs_with_resampled_adaptations(tiny_runs, tmp_path, capsys):
+    from experiments.plots import fig3_data
+    from experiments.plots import main as plots_main
+
+    out = tmp_path / "fig" / "fig3.png"
+    out.parent.mkdir()
+    assert plots_main(["fig3", str(tiny_runs["globex"]), str(tiny_runs["pearl"]), "--out", str(out),
+                       "--tasks", "4"]) == 0
+    for path in (out, out.with_suffix(".pdf")):
+        assert os.path.getsize(path) > 10_000, path
+    assert "note:" not in capsys.readouterr().err  # one seed: both runs share their test tasks
+    for algo, run_dir in tiny_runs.items():
+        data = fig3_data(str(run_dir), 4)
+        assert data["algo"] == algo and data["adapt_position"].shape == (4, 10, 20, 2)
+        assert data["explore_position"].shape == (4, 2, 20, 2)
+        # Every task's 10 adaptation trajectories differ from one another. PEARL's policy sees no z_l and acts
+        # deterministically, so there only the resampled z_g can make them differ.
+        for task in data["adapt_position"]:
+            flat = task.reshape(10, -1)
+            assert len({row.tobytes() for row in flat}) == 10, algo
+
+
+FIG3_BAD = [
+    (["--tasks", "3"], "tasks"),
+    (["--tasks", "7"], "tasks"),
+    (["--tasks", "four"], "tasks"),
+    (["--out", "/no/such/dir/fig3.png"], "out"),
+]
+
+
+@pytest.mark.parametrize("args,field", FIG3_BAD, ids=[" ".join(a) for a, _ in FIG3_BAD])
+def test_fig3_bad_input_exits_2_with_one_line_naming_the_flag(args, field, tiny_runs, capsys):
+    code = plots_main_fig3(tiny_runs, args)
+    err = capsys.readouterr().err.strip()
+    assert code == 2 and len(err.splitlines()) == 1 and err.startswith(f"error: {field}:")
+
+
+def test_fig3_refuses_more_test_tasks_than_a_run_has(tiny_runs, tmp_path, capsys):
+    small = tmp_path / "two-tasks"
+    assert main([*TINY_RUN, "--algo", "pearl", "--set", "num_test_tasks=2", "--out", str(small)]) == 0
+    capsys.readouterr()
+    assert plots_main_fig3(dict(globex=tiny_runs["globex"], pearl=small), ["--tasks", "4"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith("error: tasks:") and "has 2" in err
+
+
+def plots_main_fig3(runs, args):
+    from experiments.plots import main as plots_main
+
+    return plots_main(["fig3", str(runs["globex"]), str(runs["pearl"]), *args])
 
 
 def test_probe_scripted_episode_goes_to_the_circle_and_stops():
@@ -56,13 +134,14 @@ def test_probe_scripted_episode_goes_to_the_circle_and_stops():
     env = PointRobot()
     task = take_task(env.sample_tasks(jax.random.PRNGKey(0), 1), 0)
     angle = jnp.arctan2(task.goal[1], task.goal[0])
-    ctx = scripted_episode(env, task, angle, use_next_obs=True)  # (s, a, r, s') rows
-    assert ctx.shape == (20, 7)
-    s, a, r, s_next = ctx[:, :2], ctx[:, 2:4], ctx[:, 4], ctx[:, 5:]
-    assert jnp.allclose(jnp.linalg.norm(s_next, axis=-1)[9:], 1.0, atol=1e-5)  # on the circle from step 10
+    ctx = scripted_episode(env, task, angle, use_next_obs=True)  # (s, a, r, s') rows, s = (x, y, d)
+    assert ctx.shape == (20, 9)
+    s, a, r, s_next = ctx[:, :3], ctx[:, 3:5], ctx[:, 5], ctx[:, 6:]
+    assert jnp.allclose(jnp.linalg.norm(s_next[:, :2], axis=-1)[9:], 1.0, atol=1e-5)  # on the circle from step 10
     assert jnp.allclose(s[1:], s_next[:-1]) and jnp.allclose(a[10:], 0.0)
-    assert jnp.allclose(s_next[:10], s[:10] + 0.1 * a[:10], atol=1e-6)
+    assert jnp.allclose(s_next[:10, :2], s[:10, :2] + 0.1 * a[:10], atol=1e-6)
     assert jnp.allclose(r, -(1.0 - jnp.minimum(0.1 * jnp.arange(1, 21), 1.0)), atol=1e-5)  # aimed at the goal
+    assert jnp.allclose(s_next[:, 2], -r, atol=1e-6) and s[0, 2] == pytest.approx(1.0)  # d as the env gives it
 
 
 BAD = [
