@@ -129,8 +129,9 @@ def test_predecessors_zero_at_starts_and_after_auto_reset():
         else:
             np.testing.assert_array_equal(out.prev_context[t], ctx[t - 1])
             assert float(out.is_first[t]) == 0.0
-    # After the reset the robot restarts at the origin.
-    np.testing.assert_array_equal(out.obs[7], [0.0, 0.0])
+    # After the reset the robot restarts at the origin: the reset observation (x, y, d) again.
+    np.testing.assert_array_equal(out.obs[7, :2], [0.0, 0.0])
+    np.testing.assert_array_equal(out.obs[7], out.obs[0])
     assert not term[-1]  # the time limit is not terminal
 
 
