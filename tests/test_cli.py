@@ -157,6 +157,7 @@ BAD = [
     (["--set", "batch_size=100000"], "batch_size"),
     (["--set", "exploration_episodes=0"], "exploration_episodes"),
     (["--set", "local_prior=uniform"], "local_prior"),
+    (["--set", "eval_belief=sometimes"], "eval_belief"),
     (["--set", "gamma=1.5"], "gamma"),
     (["--sweep", "meta_batch=2,4"], "meta_batch"),
     (["--sweep", "c_mi=0,abc"], "c_mi"),
