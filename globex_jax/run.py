@@ -99,9 +99,10 @@ class SeedKeys(NamedTuple):
 
 
 def seed_keys(seed: int) -> SeedKeys:
-    """One split of PRNGKey(seed). Under threefry partitionable fold_in(k, i) == split(k, n)[i], so a key
-    folded from the seed's key (as the task banks' once was, fold_in(k, 1)) is one of the keys init splits from
-    the same key; keys from one split are siblings, and every key below one of them differs from the others'."""
+    """The three streams as one split of PRNGKey(seed). The task banks once took fold_in(PRNGKey(seed), 1)
+    while init split PRNGKey(seed) itself; under threefry partitionable fold_in(k, i) == split(k, n)[i], so that
+    was init's collection key, and the train and test keys were two training tasks' initial-episode keys.
+    Siblings of one split share no key below them."""
     return SeedKeys(*jax.random.split(jax.random.PRNGKey(seed), 3))
 
 
