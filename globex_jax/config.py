@@ -19,6 +19,7 @@ PRESETS = ("paper", "cpu", "tiny")
 LOCAL_PRIORS = ("previous", "normal")
 LOCAL_INITS = ("encoder_zero", "normal")
 MI_NEGATIVES = ("all_pairs", "other_tasks")
+EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
 COMPUTE_DTYPES = ("float32", "bfloat16")
 
@@ -99,6 +100,9 @@ class Config:
     lr_mi: float = 3e-4
     # evaluation
     exploration_episodes: int = 2
+    # reset: every test task explores from the prior; chain: the authors' protocol, each test task from the
+    # previous one's posterior (run beside the epochs, reported as *_chain metrics; SPEC section 4)
+    eval_belief: str = "reset"
     # switches; None means "the environment's default" (SPEC section 5)
     use_next_obs_in_context: bool | None = None
     local_prior: str = "previous"
@@ -182,6 +186,7 @@ _POINT = dict(
 
 PAPER: dict[str, dict[str, Any]] = {
     "point-robot": dict(_POINT),
+    "point-robot-xy": dict(_POINT),
     "sparse-point-robot": dict(_POINT, gamma=0.9),
     "point-robot-oracle": dict(_POINT),  # the diagnostic upper bound: point-robot with the goal observed
     "cheetah-vel": dict(
@@ -232,7 +237,8 @@ CPU_SIZES: dict[str, Any] = dict(
     meta_batch=4,
     grad_steps_per_epoch=500,
 )
-CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "sparse-point-robot": 100, "point-robot-oracle": 100}
+CPU_EPOCHS: dict[str, int] = {"point-robot": 100, "point-robot-xy": 100, "sparse-point-robot": 100,
+                              "point-robot-oracle": 100}
 # On the point robots the `cpu` preset keeps the paper's meta_batch of 16 tasks and halves the rows per task
 # instead: over three seeds and 100 epochs this beat meta_batch 4 x batch 64 on every seed (last-10 mean -13.9
 # against -17.3; BENCHMARKS.md, sixth round), for about 1.5x the epoch time.
@@ -360,7 +366,7 @@ def validate(cfg: Config, env: Any) -> None:
         bad("tau", f"must be in (0, 1], got {cfg.tau}")
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
-        matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
+        eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
@@ -446,6 +452,9 @@ FIELD_DOCS: dict[str, str] = {
     "lr_policy": "Adam learning rate of the policy",
     "lr_mi": "Adam learning rate of the vCLUB network g (Eq. 4)",
     "exploration_episodes": "exploration episodes per test task before the adaptation episode",
+    "eval_belief": "meta-test belief: reset (every test task explores from the prior) or chain (the authors' "
+                   "protocol: each test task explores from the previous one's posterior; reported as *_chain "
+                   "metrics beside the reset protocol's)",
     "use_next_obs_in_context": "include s' in the context tuple; unset: the environment's default",
     "local_prior": "prior of KL_l: previous (q_l(.|c_{t-1})) or normal (N(0, I), Fig. 9)",
     "local_init": "z_l at an episode's start: encoder_zero (q_l(.|0)) or normal (N(0, I))",
