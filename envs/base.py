@@ -62,6 +62,13 @@ class MetaEnv(abc.ABC):
     def step(self, state: EnvState, action: jax.Array, task: Task) -> EnvState:
         """One control step; action in [-1, 1]^action_size (unbatched)."""
 
+    # The out-of-distribution task range, in words, for `sample_ood_tasks`; None: the env has none.
+    ood_range: str | None = None
+
+    def sample_ood_tasks(self, key: jax.Array, n: int) -> Task:
+        """n tasks from outside the training distribution (README: "Out-of-distribution tasks")."""
+        raise NotImplementedError(f"{self.name} has no out-of-distribution task range")
+
     def task_banks(self, key: jax.Array, num_train: int, num_test: int) -> tuple[Task, Task]:
         """Training and held-out test tasks, each sampled once per seed with its own key."""
         k_train, k_test = jax.random.split(key)

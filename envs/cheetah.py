@@ -47,9 +47,18 @@ class CheetahVel(Cheetah):
 
     name = "cheetah-vel"
     max_velocity = 2.0
+    ood_velocity = (2.0, 3.0)
+
+    @property
+    def ood_range(self):
+        return f"target velocity U[{self.ood_velocity[0]:g}, {self.ood_velocity[1]:g}]"
 
     def sample_tasks(self, key, n):
         return VelocityTask(velocity=jax.random.uniform(key, (n,), minval=0.0, maxval=self.max_velocity))
+
+    def sample_ood_tasks(self, key, n):
+        lo, hi = self.ood_velocity
+        return VelocityTask(velocity=jax.random.uniform(key, (n,), minval=lo, maxval=hi))
 
     def _reward_and_done(self, data0, data, action, task):
         err = jnp.abs(self.forward_velocity(data0, data) - task.velocity)
@@ -61,6 +70,7 @@ class CheetahVelSparse(CheetahVel):
 
     name = "cheetah-vel-sparse"
     max_velocity = 3.0
+    ood_velocity = (3.0, 4.0)
     episode_length = 64
     goal_radius = 0.5
 

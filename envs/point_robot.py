@@ -36,9 +36,15 @@ class PointRobot(MetaEnv):
     can_terminate = False
     max_angle = 2.0 * jnp.pi
 
+    ood_range = "goals at radius 1.5, angle U[0, 2pi)"
+
     def sample_tasks(self, key, n):
         angle = jax.random.uniform(key, (n,), minval=0.0, maxval=self.max_angle)
         return GoalTask(goal=jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1))
+
+    def sample_ood_tasks(self, key, n):
+        angle = jax.random.uniform(key, (n,), minval=0.0, maxval=2.0 * jnp.pi)
+        return GoalTask(goal=1.5 * jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1))
 
     def observe(self, pos, goal):
         """The observation at position pos [..., 2] of the task with goal [2]."""
@@ -78,6 +84,11 @@ class SparsePointRobot(PointRobotXY):
 
     name = "sparse-point-robot"
     max_angle = jnp.pi
+    ood_range = "goal angles U[pi, 2pi) on the unit circle (the lower half)"
+
+    def sample_ood_tasks(self, key, n):
+        angle = jax.random.uniform(key, (n,), minval=jnp.pi, maxval=2.0 * jnp.pi)
+        return GoalTask(goal=jnp.stack([jnp.cos(angle), jnp.sin(angle)], axis=-1))
     goal_radius = 0.2
 
     def reward(self, pos, goal):

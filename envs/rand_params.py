@@ -83,6 +83,8 @@ class RandParams(PlanarMjxEnv):
         mujoco.mj_setConst(m, mujoco.MjData(m))
         return m
 
+    ood_range = "log-scale exponents of magnitude U(3, 4), either sign, per element (training: U(-3, 3))"
+
     def sample_tasks(self, key, n):
         keys = jax.random.split(key, len(SCALED_FIELDS))
         scale = {
@@ -97,6 +99,16 @@ class RandParams(PlanarMjxEnv):
             )
             for k, (field, base) in zip(keys, SCALED_FIELDS.items())
         }
+        return self.tasks_from_scales(scale)
+
+    def sample_ood_tasks(self, key, n):
+        scale = {}
+        for k, (field, base) in zip(jax.random.split(key, len(SCALED_FIELDS)), SCALED_FIELDS.items()):
+            k_mag, k_sign = jax.random.split(k)
+            shape = (n,) + getattr(self.mj_model, field).shape
+            magnitude = jax.random.uniform(k_mag, shape, minval=LOG_SCALE_LIMIT, maxval=LOG_SCALE_LIMIT + 1.0)
+            sign = jnp.where(jax.random.bernoulli(k_sign, 0.5, shape), 1.0, -1.0)
+            scale[field] = np.asarray(base ** (sign * magnitude))
         return self.tasks_from_scales(scale)
 
     def tasks_from_scales(self, scale: dict) -> RandParamsTask:

@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
 # The point robots on one GPU: the KL-weight calibration (seeds 100-102), then GLOBEX against PEARL over seeds 0-4
-# with the chosen weights on point-robot (eval_belief reset and chain), point-robot-xy and sparse-point-robot.
+# with the chosen weights on point-robot, point-robot-xy and sparse-point-robot. The point-robot runs use
+# eval_belief=chain, which reports both protocols from one training run: its reset metrics are those of an
+# eval_belief=reset run bit for bit (tests/test_trainer.py), so a second, reset run would repeat it.
 #
-#   bash scripts/gpu_point_robot.sh OUT_DIR            # both phases
-#   PHASE=compare BG=4 BP=1 bash scripts/gpu_point_robot.sh OUT_DIR   # the comparison alone, weights given
+#   bash scripts/gpu_point_robot.sh OUT_DIR                             # both phases
+#   PHASE=calibrate bash scripts/gpu_point_robot.sh OUT_DIR             # the calibration alone
+#   PHASE=compare BG=4 BP=1 bash scripts/gpu_point_robot.sh OUT_DIR     # the comparison alone, weights given
 #
 # Every group is one vmapped program (seeds x sweep values); the programs of a phase run side by side, each its
 # own process. PRESET (cpu) and EPOCHS (the preset's) set the schedule, EXTRA adds flags to every run, LIMIT (s)
@@ -52,21 +55,21 @@ if [ "$PHASE" != compare ]; then
   wait
   BG=$(choose cal-globex beta_g) || exit 1
   BP=$(choose cal-pearl beta_g) || exit 1
+  tar -czf "$OUT/calibration-runs.tar.gz" --exclude=checkpoints "$RUNS/cal-globex" "$RUNS/cal-pearl"
 fi
+if [ "$PHASE" = calibrate ]; then echo "chosen: GLOBEX beta_g = beta_l = $BG; PEARL beta_g = $BP"; exit 0; fi
 echo "chosen: GLOBEX beta_g = beta_l = $BG; PEARL beta_g = $BP" | tee "$OUT/chosen.txt"
 S=0,1,2,3,4
 for env in point-robot point-robot-xy sparse-point-robot; do
-  train "globex-$env" --env "$env" --algo globex --seeds $S --set beta_g="$BG" --set beta_l="$BG" &
-  train "pearl-$env" --env "$env" --algo pearl --seeds $S --set beta_g="$BP" &
+  belief=(); [ "$env" = point-robot ] && belief=(--set eval_belief=chain)
+  train "globex-$env" --env "$env" --algo globex --seeds $S --set beta_g="$BG" --set beta_l="$BG" "${belief[@]}" &
+  train "pearl-$env" --env "$env" --algo pearl --seeds $S --set beta_g="$BP" "${belief[@]}" &
 done
-train globex-point-robot-chain --env point-robot --algo globex --seeds $S --set beta_g="$BG" --set beta_l="$BG" \
-  --set eval_belief=chain &
-train pearl-point-robot-chain --env point-robot --algo pearl --seeds $S --set beta_g="$BP" --set eval_belief=chain &
 wait
 excl=(--exclude=xla-cache)
 for d in "$RUNS"/*/; do
   n=$(basename "$d")
   case $n in globex-point-robot|pearl-point-robot) ;; *) excl+=(--exclude="$RUNS/$n/checkpoints") ;; esac
 done
-tar -czf "$OUT/point-robot-runs.tar.gz" "${excl[@]}" "$RUNS"
+tar -czf "$OUT/point-robot-runs.tar.gz" "${excl[@]}" "$RUNS"/*-point-robot*
 ls -la "$OUT"
