@@ -100,10 +100,7 @@ def parse_overrides(sets: list[str], epochs: str | None) -> dict:
             raise ConfigError(f"--set: use --{k} to choose the {k}")
         if not v.strip():
             raise ConfigError(f"--set: {k} needs a value, got {item!r}")
-        value = coerce_value(k, v.strip())
-        if k in out and out[k] != value:
-            raise ConfigError(f"--set: {k} is given twice, as {out[k]!r} and {value!r}")
-        out[k] = value
+        out[k] = coerce_value(k, v.strip())  # a field set twice takes the last value, as flags usually do
     if epochs is not None:
         out["epochs"] = coerce_value("epochs", epochs)
     return out

@@ -24,7 +24,7 @@ train() {  # name, flags...: a fresh run, or a resume of a stopped one
   local name=$1; shift
   local dir=$RUNS/$name
   if [ -f "$dir/summary.json" ]; then echo "$name: done"; return; fi
-  if [ -d "$dir/checkpoints" ]; then
+  if ls "$dir/checkpoints" 2>/dev/null | grep -qE '^[0-9]+$'; then  # a complete checkpoint: resume from it
     cmd=(python3 -m experiments.train --resume "$dir" --compile-cache "$CACHE" --quiet)
   else
     cmd=(python3 -m experiments.train --preset "$PRESET" "${epochs[@]}" --out "$dir" --overwrite --compile-cache "$CACHE"

@@ -177,7 +177,6 @@ BAD = [
     (["--sweep", "beta_g,beta_l=0.1,1", "--sweep", "beta_l=2,3"], "beta_l"),
     (["--algo", "pearl", "--sweep", "c_mi=0,0.1"], "c_mi"),
     (["--algo", "pearl", "--sweep", "lr_mi=1e-4,3e-4"], "lr_mi"),
-    (["--set", "c_mi=0.1", "--set", "c_mi=0.2"], "c_mi"),
     (["--set", "c_mi="], "c_mi"),
     (["--set", "rl_hidden=32,0"], "rl_hidden"),
     (["--set", "beta_g=nan"], "beta_g"),
