@@ -18,6 +18,7 @@ ALGOS = ("globex", "pearl")
 PRESETS = ("paper", "cpu", "tiny")
 LOCAL_PRIORS = ("previous", "normal")
 LOCAL_INITS = ("encoder_zero", "normal")
+LOCAL_ENCODERS = ("mlp", "gru")
 MI_NEGATIVES = ("all_pairs", "other_tasks")
 EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
@@ -107,6 +108,10 @@ class Config:
     use_next_obs_in_context: bool | None = None
     local_prior: str = "previous"
     local_init: str = "encoder_zero"
+    # the local encoder's structure (Fig. 8): mlp (one transition) or gru (a GRU over the episode's transitions,
+    # trained on context segments of local_segment consecutive steps; 0 = the episode length H)
+    local_encoder: str = "mlp"
+    local_segment: int = 0
     mi_negatives: str = "all_pairs"
     first_posterior_from_prior: bool = True
     sample_global_embedding: bool = True
@@ -365,7 +370,7 @@ def validate(cfg: Config, env: Any) -> None:
     if not 0.0 < cfg.tau <= 1.0:
         bad("tau", f"must be in (0, 1], got {cfg.tau}")
     choices = dict(
-        local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
+        local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS, mi_negatives=MI_NEGATIVES,
         eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
     )
     for name, allowed in choices.items():
@@ -383,6 +388,12 @@ def validate(cfg: Config, env: Any) -> None:
         if cfg.num_train_tasks != n or cfg.num_test_tasks != n:
             bad("num_train_tasks", f"{cfg.env} has exactly {n} tasks (test = train); set num_train_tasks=num_test_tasks={n}")
     H = env.episode_length
+    if isinstance(cfg.local_segment, bool) or not isinstance(cfg.local_segment, int):
+        bad("local_segment", f"expected an integer, got {cfg.local_segment!r}")
+    if cfg.local_encoder == "gru" and not 0 <= cfg.local_segment <= H:
+        bad("local_segment", f"must be in [0, {H}] (0: the episode length {H}), got {cfg.local_segment}")
+    if cfg.local_encoder == "mlp" and cfg.local_segment != 0:
+        bad("local_segment", "only local_encoder=gru samples context segments; leave it 0 with the mlp encoder")
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
     ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
@@ -458,6 +469,10 @@ FIELD_DOCS: dict[str, str] = {
     "use_next_obs_in_context": "include s' in the context tuple; unset: the environment's default",
     "local_prior": "prior of KL_l: previous (q_l(.|c_{t-1})) or normal (N(0, I), Fig. 9)",
     "local_init": "z_l at an episode's start: encoder_zero (q_l(.|0)) or normal (N(0, I))",
+    "local_encoder": "the local encoder q_l (Fig. 8): mlp (one transition, the paper's) or gru (a GRU over the "
+                     "episode's transitions; its context batches are segments of consecutive steps, README)",
+    "local_segment": "gru only: steps per context segment, 1 to H (0: the episode length H); context_batch rows "
+                     "are whole segments, the last one cut short",
     "mi_negatives": "vCLUB negatives: all_pairs or other_tasks (same-task pairs excluded)",
     "first_posterior_from_prior": "the first posterior episode of a draw samples z_g from the prior",
     "sample_global_embedding": "pi, Q and V see a z_g sample (true) or its [mean, var] (false, Fig. 10)",
@@ -477,7 +492,7 @@ FIELD_DOCS: dict[str, str] = {
 UNUSED_BY_ALGO: dict[str, tuple[str, ...]] = {
     "globex": (),
     "pearl": ("beta_l", "c_trans", "c_mi", "lr_mi", "decoder_hidden", "club_hidden", "local_prior", "local_init",
-              "mi_negatives", "sample_local_embedding"),
+              "local_encoder", "local_segment", "mi_negatives", "sample_local_embedding"),
 }
 
 LIST_FIELDS_HINT = "see python -m experiments.train --list-fields"

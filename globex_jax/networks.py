@@ -51,6 +51,45 @@ class GaussianEncoder(nn.Module):
         return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
 
 
+class GRUEncoder(nn.Module):
+    """The recurrent local encoder (`local_encoder=gru`, Fig. 8): q_l(. | c_{0:t}) from a GRU over the episode.
+
+    As PEARL's recurrent encoder (oyster's RecurrentEncoder, with a GRU for its LSTM): each transition c [..., C]
+    goes through an MLP trunk (`hidden`, ReLU on every layer), then a GRU cell of width hidden[-1], then a
+    linear head to (mu, var) [..., L], var = softplus(raw) floored at 1e-7 as in GaussianEncoder. The trunk and
+    head are Xavier-normal with zero biases as the MLP encoders; the cell keeps flax's GRUCell initialisation
+    (Xavier-normal input kernels here, orthogonal recurrent kernels, zero biases). The state h is float32.
+
+    Methods (`apply(..., method=...)`): `embed(c)`, the trunk; `cell(h, x)`, one GRU step; `head(h)`, (mu, var).
+    `__call__(h, c)` is one whole step, head(cell(h, embed(c))), and is what `init` traces.
+    """
+
+    hidden: Sequence[int]
+    latent_dim: int
+    dtype: Any = jnp.float32
+
+    def setup(self):
+        dense = lambda w: nn.Dense(w, kernel_init=xavier_normal, bias_init=zeros, dtype=self.dtype)  # noqa: E731
+        self.trunk = [dense(w) for w in self.hidden]
+        self.gru = nn.GRUCell(self.hidden[-1], kernel_init=xavier_normal, dtype=self.dtype)
+        self.out = dense(2 * self.latent_dim)
+
+    def embed(self, c):
+        for layer in self.trunk:
+            c = nn.relu(layer(c))
+        return c
+
+    def cell(self, h, x):
+        return self.gru(h, x)[0].astype(jnp.float32)
+
+    def head(self, h):
+        mu, raw = jnp.split(self.out(h).astype(jnp.float32), 2, axis=-1)
+        return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
+
+    def __call__(self, h, c):
+        return self.head(self.cell(h, self.embed(c)))
+
+
 class ClubNet(nn.Module):
     """vCLUB's Gaussian g(y | x): x [..., L] -> (mu, logvar) [..., L]; logvar is tanh-bounded."""
 
@@ -101,8 +140,12 @@ class Networks:
         L = cfg.latent_dim
         dt = jnp.dtype(cfg.compute_dtype)
         self.globex = cfg.algo == "globex"
+        # The recurrent local encoder, and the width of its state (0: none, the MLP encoder or PEARL).
+        self.gru = self.globex and cfg.local_encoder == "gru"
+        self.hidden_size = cfg.encoder_hidden[-1] if self.gru else 0
         self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt)
-        self.enc_l = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt)
+        self.enc_l = GRUEncoder(cfg.encoder_hidden, L, dtype=dt) if self.gru else GaussianEncoder(
+            cfg.encoder_hidden, L, dtype=dt)
         self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt)
         self.club = ClubNet(cfg.club_hidden, L, dtype=dt)
         self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt)
@@ -129,7 +172,53 @@ class Networks:
             "v": self.v.init(ks[7], jnp.concatenate([s, z], -1)),
         }
         if self.globex:
-            params["enc_l"] = self.enc_l.init(ks[1], c)
+            params["enc_l"] = (self.enc_l.init(ks[1], jnp.zeros((1, self.hidden_size)), c) if self.gru
+                               else self.enc_l.init(ks[1], c))
             params["dec"] = self.dec.init(ks[2], jnp.zeros((1, 2 * L)))
             params["club"] = self.club.init(ks[3], jnp.zeros((1, L)))
         return params
+
+
+# ---- the GRU local encoder over time (params: params["enc_l"] of a GRUEncoder) -----------------------------
+
+def gru_initial(enc: GRUEncoder, params, context_size: int):
+    """h_{-1} [W], the state at an episode start: one step from the zero state on the zero context c_{-1} = 0.
+
+    So its head is q_l(. | 0), what `local_init=encoder_zero` and the t = 0 prior are with the MLP encoder.
+    """
+    x = enc.apply(params, jnp.zeros((context_size,)), method=GRUEncoder.embed)
+    return enc.apply(params, jnp.zeros((enc.hidden[-1],)), x, method=GRUEncoder.cell)
+
+
+def gru_step(enc: GRUEncoder, params, h, c):
+    """h_t = GRU(h_{t-1}, c_t): h [..., W], c [..., C] -> [..., W]."""
+    return enc.apply(params, h, enc.apply(params, c, method=GRUEncoder.embed), method=GRUEncoder.cell)
+
+
+def gru_head(enc: GRUEncoder, params, h):
+    """q_l's (mu, var) [..., L] from the state h [..., W]."""
+    return enc.apply(params, h, method=GRUEncoder.head)
+
+
+def gru_segments(enc: GRUEncoder, params, c, first, h_before, context_size: int):
+    """q_l along segments of consecutive steps, and the previous step's q_l (the prior of KL_l).
+
+    c: [..., S, C], the segment's contexts in time order; first: [..., S], 1 where a row starts an episode (the
+    state restarts from h_{-1} there); h_before: [..., W], the state before the segment's first row (used only
+    where that row does not start an episode). Returns (mu, var, mu_prev, var_prev), each [..., S, L]: q_l
+    after each row, from the state that row updates (q_l at t - 1; q_l(. | 0) at an episode start). The trunk
+    runs on every row at once; only the cell is a lax.scan over S.
+    """
+    x = jnp.moveaxis(enc.apply(params, c, method=GRUEncoder.embed), -2, 0)  # [S, ..., W]
+    h_init = gru_initial(enc, params, context_size)
+
+    def step(h, xs):
+        x_t, first_t = xs
+        h_in = jnp.where(first_t[..., None] > 0, h_init, h)
+        h_out = enc.apply(params, h_in, x_t, method=GRUEncoder.cell)
+        return h_out, (h_in, h_out)
+
+    _, (h_in, h_out) = jax.lax.scan(step, h_before, (x, jnp.moveaxis(first, -1, 0)))
+    mu, var = gru_head(enc, params, jnp.moveaxis(h_out, 0, -2))
+    mu_p, var_p = gru_head(enc, params, jnp.moveaxis(h_in, 0, -2))
+    return mu, var, mu_p, var_p

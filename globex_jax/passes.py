@@ -175,7 +175,9 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
             new_valid = eps.valid[span].reshape(T, E * H)
             return (new_prior, new_explored, new_valid), (eps, mu, var)
 
-        none = (empty_buffer(D, P * H, O, A, C).data, empty_buffer(T, E * H, O, A, C).data, jnp.zeros((T, E * H)))
+        W = agent.nets.hidden_size
+        none = (empty_buffer(D, P * H, O, A, C, W).data, empty_buffer(T, E * H, O, A, C, W).data,
+                jnp.zeros((T, E * H)))
         xs = (jnp.arange(2), coll_keys[:, :, :, 0], ep_keys, {k: jnp.asarray(v) for k, v in lay.items()})
         _, (eps, mus, vars_) = jax.lax.scan(run_pass, none, xs)
         collected = Collected(

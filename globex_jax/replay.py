@@ -15,6 +15,8 @@ class Transition:
 
     prev_context is the predecessor's context c_{t-1} (zeros at an episode start),
     stored as a vector because ring buffers overwrite.
+    prev_hidden [..., W] is the GRU local encoder's state h_{t-1} that the agent's z_l at this step came from
+    (h_{-1} at an episode start), with the parameters that collected the row; None (no leaf) without a GRU.
     """
 
     obs: jax.Array
@@ -24,6 +26,7 @@ class Transition:
     terminal: jax.Array
     prev_context: jax.Array
     is_first: jax.Array
+    prev_hidden: jax.Array | None = None
 
 
 def context_vector(obs, action, reward, next_obs, use_next_obs: bool):
@@ -51,13 +54,17 @@ class Buffer:
         return jnp.minimum(self.count, self.capacity)
 
 
-def empty_buffer(num_tasks: int, capacity: int, obs_size: int, action_size: int, context_size: int) -> Buffer:
+def empty_buffer(num_tasks: int, capacity: int, obs_size: int, action_size: int, context_size: int,
+                 hidden_size: int = 0) -> Buffer:
+    """hidden_size: the width of prev_hidden (0: no GRU, no such leaf)."""
+
     def z(*shape):
         return jnp.zeros((num_tasks, capacity, *shape), jnp.float32)
 
     data = Transition(
         obs=z(obs_size), action=z(action_size), reward=z(), next_obs=z(obs_size),
         terminal=z(), prev_context=z(context_size), is_first=z(),
+        prev_hidden=z(hidden_size) if hidden_size else None,
     )
     return Buffer(data=data, count=jnp.zeros((num_tasks,), jnp.int32))
 
@@ -93,6 +100,26 @@ def sample(buf: Buffer, key: jax.Array, tasks: jax.Array, n: int) -> Transition:
     u = jax.random.uniform(key, (tasks.shape[0], n))
     idx = jnp.minimum((u * size[:, None]).astype(jnp.int32), size[:, None] - 1)
     return jax.tree.map(lambda d: d[tasks[:, None], idx], buf.data)
+
+
+def sample_segments(buf: Buffer, key: jax.Array, tasks: jax.Array, k: int, length: int, episode_length: int
+                    ) -> Transition:
+    """k segments of `length` consecutive rows per task, each inside one episode slot. tasks: [M] -> [M, k, length].
+
+    The buffer must hold whole slots of H = episode_length rows from row 0 (the context buffer always does: it
+    is filled or replaced by whole slots), so slot j is rows [j H, (j + 1) H) and a slot starts an episode. A
+    segment takes a slot uniformly with replacement from the written ones, then a start uniformly among the
+    H - length + 1 that keep it inside the slot. An auto-reset inside a slot can fall inside a segment
+    (is_first marks it).
+    """
+    H = episode_length
+    slots = buf.size()[tasks] // H  # [M]
+    k_slot, k_start = jax.random.split(key)
+    u = jax.random.uniform(k_slot, (tasks.shape[0], k))
+    slot = jnp.minimum((u * slots[:, None]).astype(jnp.int32), slots[:, None] - 1)
+    offset = jax.random.randint(k_start, (tasks.shape[0], k), 0, H - length + 1)
+    idx = (slot * H + offset)[..., None] + jnp.arange(length)  # [M, k, length]
+    return jax.tree.map(lambda d: d[tasks[:, None, None], idx], buf.data)
 
 
 def sample_rows(rows: Transition, key: jax.Array, n: int) -> Transition:

@@ -1,9 +1,12 @@
 """One episode slot of one task, written once and vmapped everywhere (SPEC section 3).
 
 Within an episode z_g stays fixed and z_l is resampled from q_l(. | c_t) after
-every step. A training slot runs exactly H steps and auto-resets inside the slot
-after a termination (fresh env state, fresh z_g from the same distribution, z_l
-reset). An evaluation episode does not reset: steps after termination are masked.
+every step; with the GRU local encoder (`local_encoder=gru`) from q_l(. | c_{0:t}),
+the head of the GRU state updated with c_t, and that state rides in the scan's
+carry (None, no leaf, with the MLP encoder). A training slot runs exactly H steps
+and auto-resets inside the slot after a termination (fresh env state, fresh z_g
+from the same distribution, z_l and the GRU state reset). An evaluation episode
+does not reset: steps after termination are masked.
 """
 
 from __future__ import annotations
@@ -13,6 +16,7 @@ import jax.numpy as jnp
 from flax import struct
 
 from globex_jax.distributions import embedding_input, tanh_gaussian_sample
+from globex_jax.networks import gru_head, gru_initial, gru_step
 from globex_jax.replay import Transition, context_vector
 
 
@@ -30,15 +34,19 @@ class Agent:
     def __init__(self, cfg, nets, env, use_next_obs: bool):
         self.cfg, self.nets, self.env, self.use_next_obs = cfg, nets, env, use_next_obs
         self.globex = cfg.algo == "globex"
+        self.gru = nets.gru
         self.L = cfg.latent_dim
 
     def global_input(self, key, mu, var):
         return embedding_input(key, mu, var, self.cfg.sample_global_embedding)
 
     def local_from_context(self, params, key, ctx):
-        """z_l input after a transition with context ctx [..., C] (empty for PEARL)."""
+        """z_l input after a transition with context ctx [..., C] (empty for PEARL). MLP encoder only: the GRU's
+        z_l depends on the episode so far (`local_after`)."""
         if not self.globex:
             return jnp.zeros(ctx.shape[:-1] + (0,))
+        if self.gru:
+            raise ValueError("local_from_context: the gru local encoder needs its state; use Agent.local_after")
         mu, var = self.nets.enc_l.apply(params["enc_l"], ctx)
         return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
 
@@ -46,10 +54,42 @@ class Agent:
         """z_l at an episode start: from q_l(. | 0) (`encoder_zero`) or N(0, I) (`normal`)."""
         if not self.globex:
             return jnp.zeros(batch_shape + (0,))
+        if self.gru:
+            return self.local_start(params, key, batch_shape)[1]
         if self.cfg.local_init == "encoder_zero":
             return self.local_from_context(params, key, jnp.zeros(batch_shape + (self.nets.context_size,)))
         mu, var = jnp.zeros(batch_shape + (self.L,)), jnp.ones(batch_shape + (self.L,))
         return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
+
+    def gru_initial(self, params, batch_shape=()):
+        """The GRU state h_{-1} at an episode start [*batch_shape, W]; None without a GRU."""
+        if not self.gru:
+            return None
+        h = gru_initial(self.nets.enc_l, params["enc_l"], self.nets.context_size)
+        return jnp.broadcast_to(h, batch_shape + h.shape)
+
+    def local_start(self, params, key, batch_shape=()):
+        """(GRU state, z_l input) at an episode start; the state is None without a GRU.
+
+        With the GRU: h_{-1}, and z_l from its head q_l(. | 0) (`encoder_zero`) or from N(0, I) (`normal`).
+        """
+        if not self.gru:
+            return None, self.local_initial(params, key, batch_shape)
+        h = self.gru_initial(params, batch_shape)
+        if self.cfg.local_init == "encoder_zero":
+            mu, var = gru_head(self.nets.enc_l, params["enc_l"], h)
+        else:
+            mu, var = jnp.zeros(batch_shape + (self.L,)), jnp.ones(batch_shape + (self.L,))
+        return h, embedding_input(key, mu, var, self.cfg.sample_local_embedding)
+
+    def local_after(self, params, key, h, ctx):
+        """(GRU state, z_l input) after a transition with context ctx [..., C] from the state h (None without a
+        GRU): the MLP's q_l(. | c_t), or the head of h_t = GRU(h, c_t)."""
+        if not self.gru:
+            return None, self.local_from_context(params, key, ctx)
+        h = gru_step(self.nets.enc_l, params["enc_l"], h, ctx)
+        mu, var = gru_head(self.nets.enc_l, params["enc_l"], h)
+        return h, embedding_input(key, mu, var, self.cfg.sample_local_embedding)
 
     def act(self, params, key, obs, zg, zl, deterministic):
         """deterministic: a Python bool, or a traced bool [] (both actions are then computed, one kept)."""
@@ -83,10 +123,13 @@ def episode_fn(agent: Agent):
             auto_reset = False
         k_reset, k_zg, k_zl, key = jax.random.split(key, 4)
         state0 = env.reset(k_reset, task)
+        zg0 = agent.global_input(k_zg, zg_mu, zg_var)
+        h0, zl0 = agent.local_start(params, k_zl)
         carry0 = (
             state0,
-            agent.global_input(k_zg, zg_mu, zg_var),
-            agent.local_initial(params, k_zl),
+            zg0,
+            zl0,
+            h0,
             jnp.zeros((agent.nets.context_size,)),
             jnp.ones(()),
             jnp.zeros((), bool),
@@ -94,7 +137,7 @@ def episode_fn(agent: Agent):
         )
 
         def step(carry, _):
-            state, zg, zl, prev_ctx, is_first, done, key = carry
+            state, zg, zl, h, prev_ctx, is_first, done, key = carry
             key, k_a, k_zl, k_reset, k_zg, k_zl0 = jax.random.split(key, 6)
             action = agent.act(params, k_a, state.obs, zg, zl, deterministic)
             nxt = env.step(state, action, task)
@@ -102,12 +145,13 @@ def episode_fn(agent: Agent):
             tr = Transition(
                 obs=state.obs, action=action, reward=nxt.reward, next_obs=nxt.obs,
                 terminal=nxt.terminated.astype(jnp.float32), prev_context=prev_ctx, is_first=is_first,
+                prev_hidden=h,
             )
             valid = 1.0 - done.astype(jnp.float32)
             position = env.task_position(nxt)
-            zl_next = agent.local_from_context(params, k_zl, ctx)
+            h_next, zl_next = agent.local_after(params, k_zl, h, ctx)
             if auto_reset is False:
-                new_state, new_zg, new_zl, new_prev = nxt, zg, zl_next, ctx
+                new_state, new_zg, new_zl, new_h, new_prev = nxt, zg, zl_next, h_next, ctx
                 new_first = jnp.zeros(())
                 new_done = done | nxt.terminated
             else:
@@ -117,12 +161,14 @@ def episode_fn(agent: Agent):
                 pick = lambda a, b: jnp.where(reset, a, b)  # noqa: E731
                 new_state = jax.tree.map(pick, fresh, nxt)
                 new_zg = pick(agent.global_input(k_zg, zg_mu, zg_var), zg)
-                new_zl = pick(agent.local_initial(params, k_zl0), zl_next)
+                h_fresh, zl_fresh = agent.local_start(params, k_zl0)
+                new_zl = pick(zl_fresh, zl_next)
+                new_h = jax.tree.map(pick, h_fresh, h_next)
                 new_prev = pick(jnp.zeros_like(ctx), ctx)
                 new_first = reset.astype(jnp.float32)
                 new_done = done | (term & jnp.logical_not(auto_reset))
             out = (tr, valid, position)
-            return (new_state, new_zg, new_zl, new_prev, new_first, new_done, key), out
+            return (new_state, new_zg, new_zl, new_h, new_prev, new_first, new_done, key), out
 
         _, (trs, valid, position) = jax.lax.scan(step, carry0, None, length=H)
         ret = jnp.sum(jnp.where(valid > 0, trs.reward, 0.0))

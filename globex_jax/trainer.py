@@ -31,7 +31,7 @@ from globex_jax.distributions import (
     tanh_gaussian_sample,
 )
 from globex_jax.evaluate import make_chained_evaluate, make_evaluate, summarize
-from globex_jax.networks import Networks
+from globex_jax.networks import Networks, gru_head, gru_initial, gru_segments, gru_step
 from globex_jax.passes import Collected, make_passes
 from globex_jax.replay import Buffer, transition_context
 from globex_jax.rollout import Agent
@@ -73,7 +73,11 @@ def adam_step(params, grads, opt_state, lr):
 
 @struct.dataclass
 class Batch:
-    """One training step's data: context rows [M, N], RL rows [M, B], noise, and stop-gradient z_l."""
+    """One training step's data: context rows [M, N], RL rows [M, B], noise, and stop-gradient z_l.
+
+    With the GRU local encoder the context is K segments of S consecutive rows per task, [M, K, S]
+    (`Trainer.context_rows` gives its first N rows, [M, N]: the context batch).
+    """
 
     ctx: Any
     rl: Any
@@ -113,6 +117,10 @@ class Trainer:
         self.nets = Networks(cfg, O, A, self.context_size)
         self.agent = Agent(cfg, self.nets, env, self.use_next_obs)
         self.sizes = sizes_for(cfg, env)
+        # The GRU's context batch: K segments of S steps per task, the first N = context_batch rows kept.
+        self.gru = self.nets.gru
+        S = (cfg.local_segment or env.episode_length) if self.gru else 0
+        self.segments = (-(-cfg.context_batch // S), S) if self.gru else None
         s, D = self.sizes, cfg.tasks_per_epoch
         self.passes = make_passes(self.agent, D, s.prior_slots, s.posterior_slots, cfg.num_test_tasks)
         # With eval_every > 1 a non-evaluation epoch's rollout is the collection alone: the same passes with no
@@ -138,8 +146,9 @@ class Trainer:
         opt = {g: _adam.init(p) for g, p in group_params(params).items()}
         n = num_tasks(train_tasks)
         O, A, C = self.env.obs_size, self.env.action_size, self.context_size
-        rl = replay.empty_buffer(n, s.rl_capacity, O, A, C)
-        ctx = replay.empty_buffer(n, s.ctx_capacity, O, A, C)
+        W = self.nets.hidden_size
+        rl = replay.empty_buffer(n, s.rl_capacity, O, A, C, W)
+        ctx = replay.empty_buffer(n, s.ctx_capacity, O, A, C, W)
         pending, _, rows = self.init_passes(params, train_tasks, None, k_first, None, k_collect)
         rl, ctx = replay.fill(rl, rows), replay.fill(ctx, rows)
         return TrainState(
@@ -206,26 +215,71 @@ class Trainer:
         ks = jax.random.split(key, 7)
         tasks = jax.random.randint(ks[0], (M,), 0, num_tasks(state.train_tasks))
         rb = replay.sample(state.rl, ks[2], tasks, B)
-        # The RL rows' local embeddings: z_l ~ q_l(.|c_{t-1}) and z_l' ~ q_l(.|c_t), both stop-gradient.
-        zl = self.agent.local_from_context(state.params, ks[5], rb.prev_context)
+        if self.gru:
+            zl, zl_next = self.gru_rl_local(state.params, rb, ks[5], jax.random.fold_in(ks[5], 1))
+        else:
+            # The RL rows' local embeddings: z_l ~ q_l(.|c_{t-1}) and z_l' ~ q_l(.|c_t), both stop-gradient.
+            zl = self.agent.local_from_context(state.params, ks[5], rb.prev_context)
         if self.globex and cfg.local_init == "normal":
             fresh = embedding_input(ks[6], jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding)
             zl = jnp.where(rb.is_first[..., None] > 0, fresh, zl)
-        k_next = jax.random.fold_in(ks[5], 1)
-        zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
+        if not self.gru:
+            k_next = jax.random.fold_in(ks[5], 1)
+            zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
+        if self.gru:  # whole segments of consecutive rows (README, the GRU local encoder)
+            ctx = replay.sample_segments(state.ctx, ks[1], tasks, *self.segments, self.sizes.H)
+        else:
+            ctx = replay.sample(state.ctx, ks[1], tasks, N)
         return Batch(
-            ctx=replay.sample(state.ctx, ks[1], tasks, N), rl=rb,
+            ctx=ctx, rl=rb,
             eps_g=jax.random.normal(ks[3], (M, L)), eps_l=jax.random.normal(ks[4], (M, N, L)),
             zl=jax.lax.stop_gradient(zl), zl_next=jax.lax.stop_gradient(zl_next),
             key_pi=jax.random.fold_in(ks[6], 1),
         )
 
+    def gru_rl_local(self, params, rb, key, key_next):
+        """The RL rows' z_l and z_l' [M, B, .] with the GRU local encoder (stop-gradient, as z_l always is in SAC).
+
+        z_l: the current head on the stored state h_{t-1} the agent acted on (h_{-1} with the current parameters
+        at an episode start); z_l': the head of h_t = GRU(h_{t-1}, c_t) with the current parameters, the state
+        the agent holds at s'. Recomputing h_{t-1} from the episode would need its earlier rows, H times the GRU
+        per row (README, the GRU local encoder).
+        """
+        enc, p = self.nets.enc_l, params["enc_l"]
+        h0 = gru_initial(enc, p, self.context_size)
+        h = jnp.where(rb.is_first[..., None] > 0, h0, rb.prev_hidden)
+        zl = embedding_input(key, *gru_head(enc, p, h), self.cfg.sample_local_embedding)
+        h_next = gru_step(enc, p, h, transition_context(rb, self.use_next_obs))
+        zl_next = embedding_input(key_next, *gru_head(enc, p, h_next), self.cfg.sample_local_embedding)
+        return zl, zl_next
+
+    def context_rows(self, ctx):
+        """The context batch's rows [M, N]: the rows as sampled, or the GRU's segments [M, K, S] laid end to end,
+        the last one cut short at N rows."""
+        if not self.gru:
+            return ctx
+        N = self.cfg.context_batch
+        return jax.tree.map(lambda a: a.reshape((a.shape[0], -1) + a.shape[3:])[:, :N], ctx)
+
     def encode(self, params, batch: Batch) -> dict:
-        """Global posterior of each task's context [M, L] and per-row local posteriors [M, N, L], with samples."""
-        c = transition_context(batch.ctx, self.use_next_obs)
+        """Global posterior of each task's context [M, L] and per-row local posteriors [M, N, L], with samples.
+
+        With the GRU also the local prior of each row, its q_l at the previous step (mu_lp, var_lp [M, N, L]).
+        """
+        if self.gru:
+            c_seg = transition_context(batch.ctx, self.use_next_obs)  # [M, K, S, C]
+            c = self.context_rows(c_seg)
+        else:
+            c = transition_context(batch.ctx, self.use_next_obs)
         mu_g, var_g = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
         out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * batch.eps_g)
-        if self.globex:
+        if self.gru:
+            # Each segment starts from the stored state before its first row (h_{-1} at an episode start).
+            seq = gru_segments(self.nets.enc_l, params["enc_l"], c_seg, batch.ctx.is_first,
+                               batch.ctx.prev_hidden[:, :, 0], self.context_size)
+            mu_l, var_l, mu_lp, var_lp = (self.context_rows(x) for x in seq)
+            out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l, mu_lp=mu_lp, var_lp=var_lp)
+        elif self.globex:
             mu_l, var_l = self.nets.enc_l.apply(params["enc_l"], c)
             out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l)
         return out
@@ -249,7 +303,7 @@ class Trainer:
         Returns (encoder loss + L_Q, (loss terms, stop-gradient z_g input of the RL rows)).
         Only z_g carries gradient from L_Q, into the global encoder.
         """
-        cfg, nets, cb, rb = self.cfg, self.nets, batch.ctx, batch.rl
+        cfg, nets, cb, rb = self.cfg, self.nets, self.context_rows(batch.ctx), batch.rl
         enc = self.encode(params, batch)
         aux = {}
         if self.globex:
@@ -262,7 +316,9 @@ class Trainer:
                 -1,
             )
             aux["transition"] = losses.transition_loss(recon, target, self.context_sizes) + poisoned["transition"]
-            if cfg.local_prior == "previous":
+            if cfg.local_prior == "previous" and self.gru:  # the GRU's q_l at t - 1
+                mu_p, var_p = enc["mu_lp"], enc["var_lp"]
+            elif cfg.local_prior == "previous":
                 mu_p, var_p = nets.enc_l.apply(params["enc_l"], cb.prev_context)
             else:
                 mu_p, var_p = jnp.zeros_like(enc["mu_l"]), jnp.ones_like(enc["var_l"])
