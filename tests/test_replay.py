@@ -139,3 +139,22 @@ def test_rl_capacity_covers_six_sigma():
     cap = replay.rl_capacity(2000, 1000, 200, 5, 100)
     # 1000 draws over 100 tasks: mean 10, std ~3.15 -> 29 draws.
     assert cap == 2000 + 29 * 1000
+
+
+def test_segments_are_consecutive_rows_inside_one_written_slot():
+    """sample_segments (the GRU's context batch): every segment is `length` consecutive rows of one episode slot
+    of H rows, only written slots are drawn, and every start that keeps a segment inside its slot is reachable."""
+    H, length = 5, 3
+    buf = replay.empty_buffer(2, 4 * H, 2, 2, 5)
+    buf = replay.replace(buf, jnp.int32(0), _rows(3 * H, start=0.0))  # task 0: three slots
+    buf = replay.replace(buf, jnp.int32(1), _rows(H, start=0.0))  # task 1: one slot
+    s = replay.sample_segments(buf, jax.random.PRNGKey(0), jnp.array([0, 1, 0]), 500, length, H)
+    r = np.asarray(s.reward).astype(int)  # the row index
+    assert r.shape == (3, 500, length)
+    np.testing.assert_array_equal(np.diff(r, axis=-1), 1)  # consecutive
+    np.testing.assert_array_equal(r[..., 0] // H, r[..., -1] // H)  # inside one slot
+    starts = {0: set(r[[0, 2], :, 0].ravel()), 1: set(r[1, :, 0])}
+    assert starts[0] == {j * H + o for j in range(3) for o in range(H - length + 1)}
+    assert starts[1] == set(range(H - length + 1))
+    whole = replay.sample_segments(buf, jax.random.PRNGKey(1), jnp.array([0]), 50, H, H)  # whole slots
+    assert set(np.asarray(whole.reward[0, :, 0]).astype(int)) == {0, H, 2 * H}
