@@ -223,12 +223,11 @@ class Trainer:
         if self.globex and cfg.local_init == "normal":
             fresh = embedding_input(ks[6], jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding)
             zl = jnp.where(rb.is_first[..., None] > 0, fresh, zl)
-        if not self.gru:
-            k_next = jax.random.fold_in(ks[5], 1)
-            zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
-        if self.gru:  # whole segments of consecutive rows (README, the GRU local encoder)
+        if self.gru:  # the context batch: whole segments of consecutive rows (README, the GRU local encoder)
             ctx = replay.sample_segments(state.ctx, ks[1], tasks, *self.segments, self.sizes.H)
         else:
+            k_next = jax.random.fold_in(ks[5], 1)
+            zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
             ctx = replay.sample(state.ctx, ks[1], tasks, N)
         return Batch(
             ctx=ctx, rl=rb,
