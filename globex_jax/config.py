@@ -108,8 +108,8 @@ class Config:
     use_next_obs_in_context: bool | None = None
     local_prior: str = "previous"
     local_init: str = "encoder_zero"
-    # the local encoder's structure (Fig. 8): mlp (one transition) or gru (a GRU over the episode's transitions,
-    # trained on context segments of local_segment consecutive steps; 0 = the episode length H)
+    # the local encoder's structure (Fig. 8): mlp (one transition) or gru (a GRU over the episode's
+    # transitions, trained on context segments of local_segment consecutive steps; 0 = the episode length H)
     local_encoder: str = "mlp"
     local_segment: int = 0
     mi_negatives: str = "all_pairs"
@@ -370,8 +370,9 @@ def validate(cfg: Config, env: Any) -> None:
     if not 0.0 < cfg.tau <= 1.0:
         bad("tau", f"must be in (0, 1], got {cfg.tau}")
     choices = dict(
-        local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS, mi_negatives=MI_NEGATIVES,
-        eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
+        local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS,
+        mi_negatives=MI_NEGATIVES, eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS,
+        compute_dtype=COMPUTE_DTYPES,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
@@ -393,7 +394,7 @@ def validate(cfg: Config, env: Any) -> None:
     if cfg.local_encoder == "gru" and not 0 <= cfg.local_segment <= H:
         bad("local_segment", f"must be in [0, {H}] (0: the episode length {H}), got {cfg.local_segment}")
     if cfg.local_encoder == "mlp" and cfg.local_segment != 0:
-        bad("local_segment", "only local_encoder=gru samples context segments; leave it 0 with the mlp encoder")
+        bad("local_segment", "only local_encoder=gru samples context segments; leave it 0 with mlp")
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
     ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
@@ -469,10 +470,11 @@ FIELD_DOCS: dict[str, str] = {
     "use_next_obs_in_context": "include s' in the context tuple; unset: the environment's default",
     "local_prior": "prior of KL_l: previous (q_l(.|c_{t-1})) or normal (N(0, I), Fig. 9)",
     "local_init": "z_l at an episode's start: encoder_zero (q_l(.|0)) or normal (N(0, I))",
-    "local_encoder": "the local encoder q_l (Fig. 8): mlp (one transition, the paper's) or gru (a GRU over the "
-                     "episode's transitions; its context batches are segments of consecutive steps, README)",
-    "local_segment": "gru only: steps per context segment, 1 to H (0: the episode length H); context_batch rows "
-                     "are whole segments, the last one cut short",
+    "local_encoder": "the local encoder q_l (Fig. 8): mlp (one transition, the paper's) or gru (a GRU over "
+                     "the episode's transitions; its context batches are segments of consecutive steps, "
+                     "README)",
+    "local_segment": "gru only: steps per context segment, 1 to H (0: the episode length H); context_batch "
+                     "rows are whole segments, the last one cut short",
     "mi_negatives": "vCLUB negatives: all_pairs or other_tasks (same-task pairs excluded)",
     "first_posterior_from_prior": "the first posterior episode of a draw samples z_g from the prior",
     "sample_global_embedding": "pi, Q and V see a z_g sample (true) or its [mean, var] (false, Fig. 10)",

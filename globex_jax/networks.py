@@ -52,16 +52,18 @@ class GaussianEncoder(nn.Module):
 
 
 class GRUEncoder(nn.Module):
-    """The recurrent local encoder (`local_encoder=gru`, Fig. 8): q_l(. | c_{0:t}) from a GRU over the episode.
+    """The recurrent local encoder (`local_encoder=gru`, Fig. 8): q_l(. | c_{0:t}) from a GRU over the
+    episode.
 
-    As PEARL's recurrent encoder (oyster's RecurrentEncoder, with a GRU for its LSTM): each transition c [..., C]
-    goes through an MLP trunk (`hidden`, ReLU on every layer), then a GRU cell of width hidden[-1], then a
-    linear head to (mu, var) [..., L], var = softplus(raw) floored at 1e-7 as in GaussianEncoder. The trunk and
-    head are Xavier-normal with zero biases as the MLP encoders; the cell keeps flax's GRUCell initialisation
-    (Xavier-normal input kernels here, orthogonal recurrent kernels, zero biases). The state h is float32.
+    As PEARL's recurrent encoder (oyster's RecurrentEncoder, with a GRU for its LSTM): each transition
+    c [..., C] goes through an MLP trunk (`hidden`, ReLU on every layer), then a GRU cell of width hidden[-1],
+    then a linear head to (mu, var) [..., L], var = softplus(raw) floored at 1e-7 as in GaussianEncoder. The
+    trunk and head are Xavier-normal with zero biases as the MLP encoders; the cell keeps flax's GRUCell
+    initialisation (Xavier-normal input kernels here, orthogonal recurrent kernels, zero biases). The state h
+    is float32.
 
-    Methods (`apply(..., method=...)`): `embed(c)`, the trunk; `cell(h, x)`, one GRU step; `head(h)`, (mu, var).
-    `__call__(h, c)` is one whole step, head(cell(h, embed(c))), and is what `init` traces.
+    Methods (`apply(..., method=...)`): `embed(c)`, the trunk; `cell(h, x)`, one GRU step; `head(h)`,
+    (mu, var). `__call__(h, c)` is one whole step, head(cell(h, embed(c))), and is what `init` traces.
     """
 
     hidden: Sequence[int]
@@ -69,7 +71,9 @@ class GRUEncoder(nn.Module):
     dtype: Any = jnp.float32
 
     def setup(self):
-        dense = lambda w: nn.Dense(w, kernel_init=xavier_normal, bias_init=zeros, dtype=self.dtype)  # noqa: E731
+        def dense(w):
+            return nn.Dense(w, kernel_init=xavier_normal, bias_init=zeros, dtype=self.dtype)
+
         self.trunk = [dense(w) for w in self.hidden]
         self.gru = nn.GRUCell(self.hidden[-1], kernel_init=xavier_normal, dtype=self.dtype)
         self.out = dense(2 * self.latent_dim)
@@ -203,11 +207,11 @@ def gru_head(enc: GRUEncoder, params, h):
 def gru_segments(enc: GRUEncoder, params, c, first, h_before, context_size: int):
     """q_l along segments of consecutive steps, and the previous step's q_l (the prior of KL_l).
 
-    c: [..., S, C], the segment's contexts in time order; first: [..., S], 1 where a row starts an episode (the
-    state restarts from h_{-1} there); h_before: [..., W], the state before the segment's first row (used only
-    where that row does not start an episode). Returns (mu, var, mu_prev, var_prev), each [..., S, L]: q_l
-    after each row, from the state that row updates (q_l at t - 1; q_l(. | 0) at an episode start). The trunk
-    runs on every row at once; only the cell is a lax.scan over S.
+    c: [..., S, C], the segment's contexts in time order; first: [..., S], 1 where a row starts an episode
+    (the state restarts from h_{-1} there); h_before: [..., W], the state before the segment's first row (used
+    only where that row does not start an episode). Returns (mu, var, mu_prev, var_prev), each [..., S, L]:
+    q_l after each row, and q_l of the state that row updates (q_l at t - 1; q_l(. | 0) at an episode start).
+    The trunk runs on every row at once; only the cell is a lax.scan over S.
     """
     x = jnp.moveaxis(enc.apply(params, c, method=GRUEncoder.embed), -2, 0)  # [S, ..., W]
     h_init = gru_initial(enc, params, context_size)

@@ -104,7 +104,9 @@ def sample(buf: Buffer, key: jax.Array, tasks: jax.Array, n: int) -> Transition:
 
 def sample_segments(buf: Buffer, key: jax.Array, tasks: jax.Array, k: int, length: int, episode_length: int
                     ) -> Transition:
-    """k segments of `length` consecutive rows per task, each inside one episode slot. tasks: [M] -> [M, k, length].
+    """k segments of `length` consecutive rows per task, each inside one episode slot.
+
+    tasks: [M] -> leaves [M, k, length, ...].
 
     The buffer must hold whole slots of H = episode_length rows from row 0 (the context buffer always does: it
     is filled or replaced by whole slots), so slot j is rows [j H, (j + 1) H) and a slot starts an episode. A

@@ -41,12 +41,13 @@ class Agent:
         return embedding_input(key, mu, var, self.cfg.sample_global_embedding)
 
     def local_from_context(self, params, key, ctx):
-        """z_l input after a transition with context ctx [..., C] (empty for PEARL). MLP encoder only: the GRU's
-        z_l depends on the episode so far (`local_after`)."""
+        """z_l input after a transition with context ctx [..., C] (empty for PEARL).
+
+        MLP encoder only: the GRU's z_l depends on the episode so far (`local_after`)."""
         if not self.globex:
             return jnp.zeros(ctx.shape[:-1] + (0,))
         if self.gru:
-            raise ValueError("local_from_context: the gru local encoder needs its state; use Agent.local_after")
+            raise ValueError("local_from_context: the gru local encoder needs its state; use local_after")
         mu, var = self.nets.enc_l.apply(params["enc_l"], ctx)
         return embedding_input(key, mu, var, self.cfg.sample_local_embedding)
 
@@ -83,8 +84,8 @@ class Agent:
         return h, embedding_input(key, mu, var, self.cfg.sample_local_embedding)
 
     def local_after(self, params, key, h, ctx):
-        """(GRU state, z_l input) after a transition with context ctx [..., C] from the state h (None without a
-        GRU): the MLP's q_l(. | c_t), or the head of h_t = GRU(h, c_t)."""
+        """(GRU state, z_l input) after a transition with context ctx [..., C] from the state h (None without
+        a GRU): the MLP's q_l(. | c_t), or the head of h_t = GRU(h, c_t)."""
         if not self.gru:
             return None, self.local_from_context(params, key, ctx)
         h = gru_step(self.nets.enc_l, params["enc_l"], h, ctx)

@@ -227,7 +227,8 @@ class Trainer:
             ctx = replay.sample_segments(state.ctx, ks[1], tasks, *self.segments, self.sizes.H)
         else:
             k_next = jax.random.fold_in(ks[5], 1)
-            zl_next = self.agent.local_from_context(state.params, k_next, transition_context(rb, self.use_next_obs))
+            c_next = transition_context(rb, self.use_next_obs)
+            zl_next = self.agent.local_from_context(state.params, k_next, c_next)
             ctx = replay.sample(state.ctx, ks[1], tasks, N)
         return Batch(
             ctx=ctx, rl=rb,
@@ -237,12 +238,12 @@ class Trainer:
         )
 
     def gru_rl_local(self, params, rb, key, key_next):
-        """The RL rows' z_l and z_l' [M, B, .] with the GRU local encoder (stop-gradient, as z_l always is in SAC).
+        """The RL rows' z_l and z_l' [M, B, .] with the GRU local encoder (the batch stops their gradient).
 
-        z_l: the current head on the stored state h_{t-1} the agent acted on (h_{-1} with the current parameters
-        at an episode start); z_l': the head of h_t = GRU(h_{t-1}, c_t) with the current parameters, the state
-        the agent holds at s'. Recomputing h_{t-1} from the episode would need its earlier rows, H times the GRU
-        per row (README, the GRU local encoder).
+        z_l: the current head on the stored state h_{t-1} the agent acted on (h_{-1} with the current
+        parameters at an episode start); z_l': the head of h_t = GRU(h_{t-1}, c_t) with the current
+        parameters, the state the agent holds at s'. Recomputing h_{t-1} from the episode would need its
+        earlier rows, up to H GRU steps per row (README, the GRU local encoder).
         """
         enc, p = self.nets.enc_l, params["enc_l"]
         h0 = gru_initial(enc, p, self.context_size)
@@ -253,15 +254,16 @@ class Trainer:
         return zl, zl_next
 
     def context_rows(self, ctx):
-        """The context batch's rows [M, N]: the rows as sampled, or the GRU's segments [M, K, S] laid end to end,
-        the last one cut short at N rows."""
+        """The context batch's rows [M, N]: the rows as sampled, or the GRU's segments [M, K, S] laid end to
+        end, the last one cut short at N rows."""
         if not self.gru:
             return ctx
         N = self.cfg.context_batch
         return jax.tree.map(lambda a: a.reshape((a.shape[0], -1) + a.shape[3:])[:, :N], ctx)
 
     def encode(self, params, batch: Batch) -> dict:
-        """Global posterior of each task's context [M, L] and per-row local posteriors [M, N, L], with samples.
+        """Global posterior of each task's context [M, L] and per-row local posteriors [M, N, L], with
+        samples.
 
         With the GRU also the local prior of each row, its q_l at the previous step (mu_lp, var_lp [M, N, L]).
         """
@@ -277,7 +279,8 @@ class Trainer:
             seq = gru_segments(self.nets.enc_l, params["enc_l"], c_seg, batch.ctx.is_first,
                                batch.ctx.prev_hidden[:, :, 0], self.context_size)
             mu_l, var_l, mu_lp, var_lp = (self.context_rows(x) for x in seq)
-            out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l, mu_lp=mu_lp, var_lp=var_lp)
+            out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l,
+                       mu_lp=mu_lp, var_lp=var_lp)
         elif self.globex:
             mu_l, var_l = self.nets.enc_l.apply(params["enc_l"], c)
             out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l)

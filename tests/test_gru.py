@@ -1,5 +1,6 @@
-"""The GRU local encoder (`local_encoder=gru`, Fig. 8): its loss terms against a hand computation, the gradient
-routing, the RL rows' z_l from the stored state, the rollout's carried state, and a tiny compiled run.
+"""The GRU local encoder (`local_encoder=gru`, Fig. 8): its loss terms against a hand computation, the
+gradient routing, the RL rows' z_l from the stored state, the rollout's carried state, and a tiny compiled
+run.
 
 The env is the point robot whose episodes terminate every 7 steps (tests/test_replay.py), so the GRU state is
 reset inside a slot, both in the rollout and inside a context segment.
@@ -21,14 +22,15 @@ from globex_jax.trainer import Trainer
 from tests.test_replay import StopAtSeven
 
 NO_POISON = {n: 0.0 for n in LOSS_NAMES}
-# Two slots of context per task; 25 context rows: with whole-episode segments (S = H = 20) one full segment and
-# the first 5 rows of another; with S = 6, five segments, the last cut to 1 row.
+# Two slots of context per task; 25 context rows: with whole-episode segments (S = H = 20) one full segment
+# and the first 5 rows of another; with S = 6, five segments, the last cut to 1 row.
 OVERRIDES = dict(local_encoder="gru", initial_steps=40, prior_steps=40, context_batch=25)
 
 
 def gru_trainer(**overrides):
     env = StopAtSeven()
-    cfg = make_config("point-robot", "globex", "tiny", dict(OVERRIDES, **overrides), episode_length=env.episode_length)
+    cfg = make_config("point-robot", "globex", "tiny", dict(OVERRIDES, **overrides),
+                      episode_length=env.episode_length)
     validate(cfg, env)
     return Trainer(cfg, env)
 
@@ -44,7 +46,7 @@ def gru():
     return tr, state.replace(params=moved)
 
 
-# ---- a float64 reference of the GRU encoder, from its parameters ---------------------------------------------
+# ---- a float64 reference of the GRU encoder, from its parameters ----------------------------------------
 
 def _np(tree):
     return jax.tree.map(lambda x: np.asarray(x, np.float64), tree)
@@ -112,8 +114,8 @@ def _segment_posteriors(g, tr, ctx):
 
 @pytest.mark.parametrize("segment", [0, 6])
 def test_loss_terms_against_a_hand_computation(gru, segment):
-    """KL_l with the GRU's q_l at t - 1 as the prior, and L_transition decoding each row from [z_g, z_l] with z_l
-    from the GRU state after that row, both against a row-by-row walk of the segments in float64."""
+    """KL_l with the GRU's q_l at t - 1 as the prior, and L_transition decoding each row from [z_g, z_l] with
+    z_l from the GRU state after that row, both against a row-by-row walk of the segments in float64."""
     tr0, state = gru
     tr = tr0 if segment == 0 else gru_trainer(local_segment=segment)
     b = jax.jit(tr.sample_batch)(state, jax.random.PRNGKey(5))
@@ -147,7 +149,8 @@ def test_loss_terms_against_a_hand_computation(gru, segment):
     z_l = mu + np.sqrt(var) * np.asarray(b.eps_l)
     z = np.concatenate([np.broadcast_to(z_g[:, None], (M, N, L)), z_l], -1)
     recon = np.asarray(tr.nets.dec.apply(p["dec"], jnp.asarray(z, jnp.float32)), np.float64)
-    target = np.concatenate([rows.obs, rows.action, tr.cfg.reward_scale * np.asarray(rows.reward)[..., None]], -1)
+    reward = tr.cfg.reward_scale * np.asarray(rows.reward)[..., None]
+    target = np.concatenate([rows.obs, rows.action, reward], -1)
     edges = np.cumsum((0,) + tr.context_sizes)
     by_hand = sum(np.mean((recon[..., a:e] - target[..., a:e]) ** 2) for a, e in zip(edges[:-1], edges[1:]))
     np.testing.assert_allclose(aux["transition"], by_hand, rtol=1e-4)
@@ -162,9 +165,9 @@ def _every_leaf_nonzero(tree):
 
 
 def test_gradient_routing(gru):
-    """As the MLP's (tests/test_trainer.py): L_Q reaches the global encoder and never the GRU, even through the
-    batch's z_l; KL_l and L_transition reach every part of the GRU (trunk, cell with its recurrent kernels,
-    head); L_V and L_pi reach no encoder; vCLUB's parameters only through their own loss."""
+    """As the MLP's (tests/test_trainer.py): L_Q reaches the global encoder and never the GRU, even through
+    the batch's z_l; KL_l and L_transition reach every part of the GRU (trunk, cell with its recurrent
+    kernels, head); L_V and L_pi reach no encoder; vCLUB's parameters only through their own loss."""
     t, st = gru
     hyper, p, key = Hyper.from_config(t.cfg), st.params, jax.random.PRNGKey(0)
     b = jax.jit(t.sample_batch)(st, key)
@@ -176,8 +179,12 @@ def test_gradient_routing(gru):
     assert _zero(g_q["enc_l"]), "the local encoder must get no gradient from L_Q"
     assert not _zero(g_q["enc_g"]), "the global encoder must get gradient from L_Q"
     assert _zero(g_q["club"]) and _zero(g_q["dec"])
-    # z_l and z_l' of the RL rows are stop-gradient: differentiating through the batch's sampling changes nothing.
-    g_q_sampled = jax.grad(lambda params: term("q", t.sample_batch(st.replace(params=params), key))(params))(p)
+    # z_l and z_l' of the RL rows are stop-gradient: differentiating through the batch's sampling changes
+    # nothing.
+    def q_through_sampling(params):
+        return term("q", t.sample_batch(st.replace(params=params), key))(params)
+
+    g_q_sampled = jax.grad(q_through_sampling)(p)
     assert _zero(g_q_sampled["enc_l"])
     for name in ("kl_l", "transition"):
         g = jax.grad(term(name))(p)
@@ -200,7 +207,8 @@ def test_gradient_routing(gru):
 
 def test_rl_rows_take_z_l_from_the_stored_state(gru):
     """With sample_local_embedding=false the batch's z_l is [mu, var] itself: the current head on the stored
-    h_{t-1} (h_{-1} from the current parameters at an episode start), and z_l' the head of GRU(h_{t-1}, c_t)."""
+    h_{t-1} (h_{-1} from the current parameters at an episode start), and z_l' the head of
+    GRU(h_{t-1}, c_t)."""
     _, st = gru
     tr = gru_trainer(sample_local_embedding=False)  # the batch's z_l reads only the encoder's parameters
     b = jax.jit(tr.sample_batch)(st, jax.random.PRNGKey(2))
@@ -214,10 +222,10 @@ def test_rl_rows_take_z_l_from_the_stored_state(gru):
 
 
 def test_rollout_carries_the_gru_state_and_resets_it():
-    """An auto-resetting training slot: the stored state of step t is the GRU over the episode's contexts so far
-    (h_{-1} at steps 0, 7 and 14, where StopAtSeven restarts), and the action at t was chosen with z_l from its
-    head. With deterministic actions and [mu, var] inputs for both embeddings the slot is a function of the
-    parameters, the task and z_g's distribution, so the actions can be recomputed."""
+    """An auto-resetting training slot: the stored state of step t is the GRU over the episode's contexts so
+    far (h_{-1} at steps 0, 7 and 14, where StopAtSeven restarts), and the action at t was chosen with z_l
+    from its head. With deterministic actions and [mu, var] inputs for both embeddings the slot is a function
+    of the parameters, the task and z_g's distribution, so the actions can be recomputed."""
     tr = gru_trainer(sample_local_embedding=False, sample_global_embedding=False)
     params = tr.nets.init(jax.random.PRNGKey(0))
     task = take_task(tr.env.sample_tasks(jax.random.PRNGKey(1), 2), 0)

@@ -142,8 +142,9 @@ def test_rl_capacity_covers_six_sigma():
 
 
 def test_segments_are_consecutive_rows_inside_one_written_slot():
-    """sample_segments (the GRU's context batch): every segment is `length` consecutive rows of one episode slot
-    of H rows, only written slots are drawn, and every start that keeps a segment inside its slot is reachable."""
+    """sample_segments (the GRU's context batch): every segment is `length` consecutive rows of one episode
+    slot of H rows, only written slots are drawn, and every start that keeps a segment inside its slot is
+    reachable."""
     H, length = 5, 3
     buf = replay.empty_buffer(2, 4 * H, 2, 2, 5)
     buf = replay.replace(buf, jnp.int32(0), _rows(3 * H, start=0.0))  # task 0: three slots
