@@ -88,6 +88,7 @@ def evaluate_run_dir(run_dir: str, kind: str, n: int, seed: int, embeddings: boo
 
     from experiments.checkpointed import restore_run
     from globex_jax.evaluate import summarize
+    from globex_jax.networks import gru_head
 
     exp, states, meta = restore_run(run_dir)
     cfg, trainer, env = exp.cfg, exp.trainer, exp.env
@@ -107,9 +108,13 @@ def evaluate_run_dir(run_dir: str, kind: str, n: int, seed: int, embeddings: boo
         if embeddings:
             param, signal = task_parameter(env, tasks), local_signal(env, tasks, results)
             arrays["zg_mu"].append(np.asarray(results["adapt_zg_mu"]))
-            if trainer.globex:
-                ctx = results["adapt_transitions"].prev_context  # z_l at step t is drawn from q_l(. | c_{t-1})
-                arrays["zl_mu"].append(np.asarray(trainer.nets.enc_l.apply(params["enc_l"], ctx)[0]))
+            if trainer.globex:  # the mean of the q_l that step t's z_l was drawn from
+                tr = results["adapt_transitions"]
+                if trainer.agent.gru:  # the head of the GRU state before step t
+                    mu_l = gru_head(trainer.nets.enc_l, params["enc_l"], tr.prev_hidden)[0]
+                else:  # q_l(. | c_{t-1})
+                    mu_l = trainer.nets.enc_l.apply(params["enc_l"], tr.prev_context)[0]
+                arrays["zl_mu"].append(np.asarray(mu_l))
             if param is not None:
                 names["param"] = param[0]
                 arrays["param"].append(param[1])
