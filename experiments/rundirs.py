@@ -18,6 +18,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable
 
 from experiments.stats import final_performance
+from globex_jax.metrics_file import DamagedMetrics, read_rows
 
 
 class ReportError(ValueError):
@@ -92,16 +93,10 @@ def _metrics_rows(run_dir: str) -> list[dict]:
     path = os.path.join(run_dir, "metrics.jsonl")
     if not os.path.exists(path):
         raise ReportError(f"metrics: {run_dir} has no metrics.jsonl; no epoch of it was evaluated")
-    lines = open(path).read().splitlines()
-    rows = []
-    for i, line in enumerate(lines):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            # A process killed mid-write leaves a cut-off last line (train's resume drops it too).
-            if i != len(lines) - 1:
-                raise ReportError(f"metrics: line {i + 1} of {path} is not JSON; the run directory is "
-                                  "damaged") from None
+    try:
+        rows = read_rows(path)
+    except DamagedMetrics as e:
+        raise ReportError(str(e)) from None
     if not rows:
         raise ReportError(f"metrics: {path} is empty; no epoch of {run_dir} was evaluated")
     return rows

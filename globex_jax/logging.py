@@ -8,6 +8,7 @@ import json
 import os
 
 from globex_jax.config import ConfigError
+from globex_jax.metrics_file import DamagedMetrics, read_rows
 
 
 class MetricsLog:
@@ -80,14 +81,10 @@ def keep_rows_through(out_dir: str, epoch: int) -> list[dict]:
     from the kept JSON rows, each by an atomic rename. Returns the kept rows.
     """
     path = os.path.join(out_dir, "metrics.jsonl")
-    lines = open(path).read().splitlines() if os.path.exists(path) else []
-    rows = []
-    for i, line in enumerate(lines):
-        try:
-            rows.append(json.loads(line))
-        except json.JSONDecodeError:
-            if i != len(lines) - 1:
-                raise ConfigError(f"metrics: line {i + 1} of {path} is not JSON; the run directory is damaged") from None
+    try:
+        rows = read_rows(path) if os.path.exists(path) else []
+    except DamagedMetrics as e:
+        raise ConfigError(str(e)) from None
     rows = [r for r in rows if r["epoch"] <= epoch]
     _replace(path, "".join(json.dumps(r) + "\n" for r in rows))
     table = io.StringIO()
