@@ -14,6 +14,17 @@ Runs (each seed and swept value of each directory) are grouped by env, algorithm
   same columns where every run of a group has them.
 - fig5_curves.png and .pdf (Fig. 5): per env, adapt_return against env steps, the mean over seeds with a 95% CI
   band, one colour per algorithm.
+- Fig. 4, for each group whose run directories have an embeddings.npz (`experiments.evaluate --embeddings`):
+  fig4_<env>_<group>_tsne (a t-SNE of each run's adapted z_g posterior means over its test tasks, coloured by the
+  task parameter) and, where there is a local embedding (GLOBEX), fig4_<env>_<group>_local (each z_l dimension
+  against the step of the adaptation episode for three tasks of each run, the distance to the goal or velocity
+  error on a twin axis). A directory without embeddings.npz is noted and left out.
+- Figs. 7-10 (ablations), for every set of groups of one env and algorithm that differ only in c_mi (fig7_c_mi_
+  <env>), local_encoder (fig8_local_encoder_<env>), local_prior (fig9_local_prior_<env>), or
+  sample_global_embedding and sample_local_embedding (fig10_sample_embedding_<env>, section V-D's four variants);
+  any other variant field gets ablation_<field>_<env>. Each: adapt_return curves (mean over seeds, 95% CI band,
+  one colour per value) beside a bar chart of final performance (mean over seeds, Student-t 95% CI, a dot per
+  seed).
 
 Reads only the run directories' files (never a checkpoint, never the trainer). Exit status: 0 written; 2 bad input
 (a missing directory, no metrics, a merge refused), with one line on stderr naming the problem.
@@ -119,7 +130,24 @@ def _provenance(g: Group) -> tuple[str, str, str, str]:
     return "<br>".join(dirs), "<br>".join(dict.fromkeys(commits)), ", ".join(devices), "<br>".join(packages)
 
 
-def table_md(summary: list[GroupStats], notes: list[str], baseline: str, reps: int, command: list[str]) -> str:
+def figures_md(out: str, fig4: list, ablations: list) -> list[str]:
+    """table.md's list of the figures beyond Fig. 5, and what each shows."""
+    lines = []
+    for f in fig4:
+        names = ", ".join(f"`{os.path.basename(p)}`" for p in f.paths if p.endswith(".png"))
+        seeds = " ".join(str(r.seed) for r in f.runs)
+        lines.append(f"- Fig. 4, {f.group.env}, {f.group.label} (seeds {seeds}): {names}")
+    for ab in ablations:
+        fig = f"Fig. {ab.number}" if ab.number is not None else "Ablation"
+        fixed = "".join(f", {k}={v}" for k, v in ab.fixed)
+        bars = "; ".join(f"{b.label}: {b.height:.2f}" for b in ab.bars)
+        lines.append(f"- {fig} ({ab.title}), {ab.env}, {ab.algo}{fixed}: `{os.path.basename(ab.stem)}.png`; "
+                     f"final adapt_return {bars}")
+    return lines
+
+
+def table_md(summary: list[GroupStats], notes: list[str], baseline: str, reps: int, command: list[str],
+             figure_lines: list[str] = ()) -> str:
     metrics = [m for m in METRICS if any(m in gs.intervals for gs in summary)]
     lines = [
         "# Results", "",
@@ -157,6 +185,7 @@ def table_md(summary: list[GroupStats], notes: list[str], baseline: str, reps: i
               "|---|---|---|---|---|---|"]
     for gs in summary:
         lines.append(f"| {gs.group.env} | {gs.group.label} | " + " | ".join(_provenance(gs.group)) + " |")
+    lines += ["", "## Figures", "", "- Fig. 5 (learning curves): `fig5_curves.png`", *figure_lines]
     unknown = sorted({r.dir for gs in summary for r in gs.group.runs if r.git is None})
     if unknown:
         notes = notes + [f"commit unknown for {', '.join(unknown)}: config.json has no git record, so a merge "
@@ -210,8 +239,8 @@ def build_parser() -> argparse.ArgumentParser:
     return p
 
 
-def report(args, command: list[str]) -> list[str]:
-    """Write the table and figures; returns the paths written."""
+def report(args, command: list[str]) -> tuple[list[str], list[str]]:
+    """Write the table and figures; returns the paths written and the notes on figures left out."""
     from experiments import figures
 
     if args.bootstrap_reps <= 0:
@@ -224,27 +253,34 @@ def report(args, command: list[str]) -> list[str]:
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
         raise ReportError(f"out: cannot make the directory {args.out} ({e.strerror})") from None
+    drawn = figures.learning_curves(groups, os.path.join(args.out, "fig5_curves"))
+    fig4, fig4_notes = figures.embedding_figures(groups, args.out)
+    ablations = figures.ablation_figures(groups, args.out)
+    drawn += [p for f in fig4 for p in f.paths] + [p for ab in ablations for p in ab.paths]
     md = os.path.join(args.out, "table.md")
     with open(md, "w") as f:
-        f.write(table_md(summary, notes, args.baseline, args.bootstrap_reps, command))
+        f.write(table_md(summary, notes + fig4_notes, args.baseline, args.bootstrap_reps, command,
+                         figures_md(args.out, fig4, ablations)))
     path = os.path.join(args.out, "table.csv")
     fields, rows = table_rows(summary)
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=fields)
         w.writeheader()
         w.writerows(rows)
-    return [md, path] + figures.learning_curves(groups, os.path.join(args.out, "fig5_curves"))
+    return [md, path] + drawn, fig4_notes
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     args = build_parser().parse_args(argv)
     try:
-        written = report(args, ["python", "-m", "experiments.report", *argv])
+        written, notes = report(args, ["python", "-m", "experiments.report", *argv])
     except ReportError as e:
         print(f"error: {e}", file=sys.stderr)
         return 2
     print("wrote " + ", ".join(written))
+    for n in notes:
+        print(f"note: {n}")
     return 0
 
 
