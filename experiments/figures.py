@@ -208,27 +208,26 @@ def draw_tsne(group: Group, entries: list, stem: str) -> tuple[list[np.ndarray |
             ax.scatter(xy[:, 0], xy[:, 1], c=c, cmap=cmap, norm=norm, s=28, edgecolors="k", linewidths=0.3)
         else:
             ax.text(0.5, 0.5, "one task: no t-SNE", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(f"{_run_title(run)} ({len(zg)} test tasks)", fontsize=9)
+        ax.set_title(f"{_run_title(run)}: {len(zg)} test tasks, perplexity {tsne_perplexity(len(zg)):.3g}",
+                     fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])
     for ax in list(axes.flat)[len(entries):]:
         ax.set_visible(False)
     fig.colorbar(matplotlib.cm.ScalarMappable(norm=norm, cmap=cmap), ax=axes.ravel().tolist(), label=name)
-    n = entries[0][1].zg_mu.shape[1]
-    fig.suptitle(f"Fig. 4 (a): t-SNE of the adapted z_g posterior means, {group.env}, {group.label} "
-                 f"(perplexity {tsne_perplexity(n):.3g})", fontsize=10)
+    fig.suptitle(f"Fig. 4 (a): t-SNE of the adapted z_g posterior means, {group.env}, {group.label}",
+                 fontsize=10)
     return coords, name, _save(fig, stem)
 
 
 def draw_local(group: Group, entries: list, stem: str, k: int = LOCAL_TASKS) -> tuple[list[list[int]], list[str]]:
     """Fig. 4 (b): per run (a row) and for k tasks (columns), each z_l dimension's mean at each step of the
     adaptation episode, and on a twin axis the signal it should track (distance to the goal, velocity error)."""
-    n_tasks = entries[0][1].zl_mu.shape[1]
-    cols = min(k, n_tasks)
+    cols = min(k, max(e.zl_mu.shape[1] for _, e, _ in entries))
     fig, axes = plt.subplots(len(entries), cols, figsize=(4.4 * cols, 2.9 * len(entries)), squeeze=False)
     picked = []
     for row, (run, e, r) in zip(axes, entries):
-        tasks = _spread_tasks(None if e.param is None else e.param[r], n_tasks, k)
+        tasks = _spread_tasks(None if e.param is None else e.param[r], e.zl_mu.shape[1], k)
         picked.append(tasks)
         for ax, t in zip(row, tasks):
             zl = e.zl_mu[r, t]  # [H, L]
