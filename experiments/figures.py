@@ -98,7 +98,7 @@ LOCAL_TASKS = 3  # tasks of each run drawn along the adaptation episode
 
 
 def tsne_perplexity(n: int) -> float:
-    """t-SNE's perplexity for n points: scikit-learn's default of 30 where n > 91, else (n - 1) / 3, so that a
+    """t-SNE's perplexity for n points: scikit-learn's default of 30 from n = 91 on, else (n - 1) / 3, so that a
     point's effective neighbourhood is about a third of the other points (scikit-learn requires perplexity < n;
     a test set has 2 to 30 tasks)."""
     return min(30.0, (n - 1) / 3)
@@ -476,7 +476,7 @@ def draw_ablation(ab: Ablation, stem: str) -> list[Bar]:
     segments = container.errorbar.lines[2][0].get_segments()  # one [[x, low], [x, high]] per bar, as drawn
     bars = [Bar(ab.value_label(g), float(p.get_height()), float(min(s[:, 1])), float(max(s[:, 1])), g.seeds)
             for g, p, s in zip(ab.groups, container.patches, segments)]
-    fixed = "".join(f", {k}={v}" for k, v in ab.fixed)
+    fixed = "".join(f", {k}={_show(v)}" for k, v in ab.fixed)
     number = f"Fig. {ab.number}: " if ab.number is not None else ""
     fig.suptitle(f"{number}{ab.title}, {ab.env} ({ab.algo}, {ab.preset} preset{fixed}): mean over seeds, "
                  f"{stats.CONFIDENCE:.0%} CI", fontsize=10)

@@ -39,7 +39,7 @@ import os
 import sys
 
 from experiments import stats
-from experiments.rundirs import ROW_METRICS, RUN_FILE_METRICS, Group, ReportError, group_runs, load_run_dir
+from experiments.rundirs import ROW_METRICS, RUN_FILE_METRICS, Group, ReportError, _show, group_runs, load_run_dir
 
 METRIC_TITLES = {
     "adapt_return": "adapt_return",
@@ -123,7 +123,7 @@ def _provenance(g: Group) -> tuple[str, str, str, str]:
     commits = []
     for d in dirs:
         git = next(r.git for r in g.runs if r.dir == d)
-        commits.append("unknown (no git record)" if git is None
+        commits.append("unknown (no git record)" if git is None or git.get("commit") is None
                        else f"{str(git.get('commit'))[:12]}{' (dirty)' if git.get('dirty') else ''}")
     packages = list(dict.fromkeys(", ".join(f"{k} {v}" for k, v in r.versions.items()) for r in g.runs))
     devices = sorted({r.device for r in g.runs})
@@ -139,7 +139,7 @@ def figures_md(out: str, fig4: list, ablations: list) -> list[str]:
         lines.append(f"- Fig. 4, {f.group.env}, {f.group.label} (seeds {seeds}): {names}")
     for ab in ablations:
         fig = f"Fig. {ab.number}" if ab.number is not None else "Ablation"
-        fixed = "".join(f", {k}={v}" for k, v in ab.fixed)
+        fixed = "".join(f", {k}={_show(v)}" for k, v in ab.fixed)
         bars = "; ".join(f"{b.label}: {b.height:.2f}" for b in ab.bars)
         lines.append(f"- {fig} ({ab.title}), {ab.env}, {ab.algo}{fixed}: `{os.path.basename(ab.stem)}.png`; "
                      f"final adapt_return {bars}")
@@ -186,7 +186,8 @@ def table_md(summary: list[GroupStats], notes: list[str], baseline: str, reps: i
     for gs in summary:
         lines.append(f"| {gs.group.env} | {gs.group.label} | " + " | ".join(_provenance(gs.group)) + " |")
     lines += ["", "## Figures", "", "- Fig. 5 (learning curves): `fig5_curves.png`", *figure_lines]
-    unknown = sorted({r.dir for gs in summary for r in gs.group.runs if r.git is None})
+    unknown = sorted({r.dir for gs in summary for r in gs.group.runs
+                      if r.git is None or r.git.get("commit") is None})
     if unknown:
         notes = notes + [f"commit unknown for {', '.join(unknown)}: config.json has no git record, so a merge "
                          "of their seeds could not be checked for the same commit"]

@@ -234,7 +234,7 @@ def group_runs(runs: list[Run], vary: Iterable[str] = (), allow_commit_mismatch:
             raise ReportError(f"epochs: runs of {what} end at different epochs ({first.where()} at "
                               f"{first.rows[-1]['epoch']}, {last.where()} at {last.rows[-1]['epoch']}); resume the "
                               "shorter ones (train --resume) or report them apart")
-        commits = {r.git["commit"]: r for r in members if r.git is not None}
+        commits = {r.git["commit"]: r for r in members if r.git is not None and r.git.get("commit") is not None}
         if len(commits) > 1 and not allow_commit_mismatch:
             (c1, r1), (c2, r2) = list(commits.items())[:2]
             raise ReportError(f"git: runs of {what} were made at different commits ({r1.dir} at {c1}, {r2.dir} at "

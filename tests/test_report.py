@@ -213,9 +213,14 @@ def test_every_table_value_is_recomputed_from_the_metrics(tiny_runs, tmp_path, c
     assert table["pearl"]["test"] == table["pearl"]["adapt_return_p"] == ""
     assert (f"| globex | pearl | adapt_return | paired, 2 seeds | {mean_d:+.2f} | {t_sf_df1(tstat):.3g} | "
             f"d_z = {mean_d / sd_d:.2f} |") in md
-    # Packages and machine beside the table; the commit is unknown (no git record) and said to be.
-    versions = json.load(open(os.path.join(tiny_runs["globex"], "config.json")))["versions"]
-    assert f"jax {versions['jax']}" in md and "| cpu |" in md and "commit unknown for" in md
+    # Packages, machine and commit beside the table; a commit that is unknown (no git record: runs made outside a
+    # git checkout) is said to be.
+    record = json.load(open(os.path.join(tiny_runs["globex"], "config.json")))
+    assert f"jax {record['versions']['jax']}" in md and "| cpu |" in md
+    if record.get("git") is None or record["git"].get("commit") is None:
+        assert "commit unknown for" in md
+    else:
+        assert f"| {record['git']['commit'][:12]}{' (dirty)' if record['git']['dirty'] else ''} |" in md
     for name in ("fig5_curves.png", "fig5_curves.pdf"):
         assert os.path.getsize(out / name) > 1000, name
     assert open(out / "fig5_curves.png", "rb").read(8) == b"\x89PNG\r\n\x1a\n"
