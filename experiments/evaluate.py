@@ -41,6 +41,8 @@ def task_parameter(env, tasks) -> tuple[str, np.ndarray] | None:
         return "target velocity", np.asarray(tasks.velocity)
     if hasattr(tasks, "direction"):
         return "direction", np.asarray(tasks.direction)
+    if hasattr(tasks, "angle"):  # ant-dir, humanoid-dir
+        return "direction angle", np.mod(np.asarray(tasks.angle), 2 * np.pi)
     return None
 
 
