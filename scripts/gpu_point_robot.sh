@@ -9,7 +9,8 @@
 #   PHASE=compare BG=4 BP=1 bash scripts/gpu_point_robot.sh OUT_DIR     # the comparison alone, weights given
 #
 # Every group is one vmapped program (seeds x sweep values); the programs of a phase run side by side, each its
-# own process. PRESET (cpu) and EPOCHS (the preset's) set the schedule, EXTRA adds flags to every run, LIMIT (s)
+# own process. PRESET (cpu) and EPOCHS (the preset's) set the schedule (CAL_EPOCHS the calibration's alone),
+# EXTRA adds flags to every run, LIMIT (s)
 # bounds each phase: a run still going then gets SIGTERM, which checkpoints it, and a second call with the same
 # RUNS on the same machine resumes it. The run directories (checkpoints only for the point-robot pair, for Fig. 3
 # and the probe) come back as OUT_DIR/point-robot-runs.tar.gz.
@@ -50,8 +51,10 @@ PY
 }
 
 if [ "$PHASE" != compare ]; then
-  train cal-globex --env point-robot --algo globex --seeds 100,101,102 --sweep beta_g,beta_l=0.01,1,4,10 &
-  train cal-pearl --env point-robot --algo pearl --seeds 100,101,102 --sweep beta_g=0.01,0.1,1,4,10 &
+  # CAL_EPOCHS shortens the calibration alone (on a CPU); the comparison keeps the preset's schedule.
+  cal=(); [ -n "${CAL_EPOCHS:-}" ] && cal=(--epochs "$CAL_EPOCHS")
+  train cal-globex --env point-robot --algo globex --seeds 100,101,102 --sweep beta_g,beta_l=0.01,1,4,10 "${cal[@]}" &
+  train cal-pearl --env point-robot --algo pearl --seeds 100,101,102 --sweep beta_g=0.01,1,4,10 "${cal[@]}" &
   wait
   BG=$(choose cal-globex beta_g) || exit 1
   BP=$(choose cal-pearl beta_g) || exit 1
