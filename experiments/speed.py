@@ -43,6 +43,7 @@ import argparse
 import datetime
 import os
 import platform
+import re
 import subprocess
 import sys
 import time
@@ -305,19 +306,29 @@ def _report(title: str, lines: list[str], rows: list[str], out: str, echo: bool 
 # ------------------------------------------------------------------ trainer
 
 
-def _flops(stage) -> float:
-    """XLA's flop count of a `jax.stages.Lowered` (the HLO as traced, before the backend's
-    optimisation) or `Compiled` (as optimised for the backend)."""
-    ca = stage.cost_analysis()
+def xla_cost(stage, key: str = "flops") -> float:
+    """XLA's cost-analysis figure `key` ("flops", "bytes accessed") of a `jax.stages.Lowered` (the HLO as
+    traced, before the backend's optimisation) or `Compiled` (as optimised for the backend); 0 where the
+    analysis is empty or has no such figure."""
+    try:
+        ca = stage.cost_analysis()
+    except (NotImplementedError, RuntimeError, ValueError):
+        return 0.0
     if isinstance(ca, (list, tuple)):  # older jax: one dict per computation
-        ca = ca[0]
-    return float(ca.get("flops", 0.0)) if ca else 0.0
+        ca = ca[0] if ca else None
+    return float(ca.get(key, 0.0) or 0.0) if ca else 0.0
 
 
-def flop_count(fn, *args, compiled: bool = False) -> float:
-    """XLA's flop count of jit(fn) at args: of its lowered HLO, or of the program compiled for this backend."""
+def _flops(stage) -> float:
+    """XLA's flop count of a `Lowered` or `Compiled` (xla_cost)."""
+    return xla_cost(stage, "flops")
+
+
+def flop_count(fn, *args, compiled: bool = False, key: str = "flops") -> float:
+    """XLA's flop count (or another cost-analysis figure) of jit(fn) at args: of its lowered HLO, or of the
+    program compiled for this backend."""
     lowered = jax.jit(fn).lower(*args)
-    return _flops(lowered.compile() if compiled else lowered)
+    return xla_cost(lowered.compile() if compiled else lowered, key)
 
 
 def _dot_flops(eqn) -> float:
@@ -369,15 +380,324 @@ def matmul_flops(fn, *args) -> float:
     return _jaxpr_matmul_flops(jaxpr)
 
 
-def loop_body_counted_once(compiled: bool = False) -> bool:
+# ------------------------------------------------------------------ HBM bytes of an optimised HLO module
+
+# bytes per element of each HLO element type (sub-byte types as fractions; a token holds no data)
+_ELEMENT_BYTES = {"pred": 1, "s8": 1, "u8": 1, "s16": 2, "u16": 2, "f16": 2, "bf16": 2, "s32": 4, "u32": 4,
+                  "f32": 4, "s64": 8, "u64": 8, "f64": 8, "c64": 8, "c128": 16, "s4": 0.5, "u4": 0.5,
+                  "s2": 0.25, "u2": 0.25, "s1": 0.125, "u1": 0.125, "token": 0}
+_ARRAY_SHAPE = re.compile(r"\b([a-z][a-z0-9]*)\[([^\]]*)\]")
+# instructions that move no data of their own: views, tuples, constants and the loop's carry
+NO_TRAFFIC = frozenset({"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "after-all",
+                        "add-dependency", "opt-barrier", "partition-id", "replica-id", "domain"})
+_SLICING = ("gather", "dynamic-slice")  # read only what they return of operand 0
+_IN_PLACE = ("dynamic-update-slice", "scatter")  # write only their update into operand 0
+
+
+def _element_bytes(dtype: str) -> float:
+    if dtype in _ELEMENT_BYTES:
+        return _ELEMENT_BYTES[dtype]
+    if dtype.startswith("f8"):  # the float8 variants (f8e4m3fn, ...)
+        return 1
+    if dtype.startswith(("f4", "f6")):
+        return 0.5 if dtype.startswith("f4") else 0.75
+    raise ValueError(f"HLO byte count: unknown element type {dtype!r}")
+
+
+def shape_bytes(shape: str) -> float:
+    """Bytes of an HLO shape's text: `f32[64,32]{1,0}`, or a tuple `(f32[2]{0}, s8[16]{0})` (summed)."""
+    total = 0.0
+    for dtype, dims in _ARRAY_SHAPE.findall(shape):
+        n = 1
+        for d in dims.replace("<=", "").split(","):
+            if d.strip():
+                n *= int(d)
+        total += _element_bytes(dtype) * n
+    return total
+
+
+def _closing(text: str, start: int) -> int:
+    """Index of the bracket closing the one at text[start]."""
+    pairs = {"(": ")", "{": "}", "[": "]"}
+    depth, opening = 0, text[start]
+    for i in range(start, len(text)):
+        if text[i] == opening:
+            depth += 1
+        elif text[i] == pairs[opening]:
+            depth -= 1
+            if depth == 0:
+                return i
+    raise ValueError(f"HLO text: unbalanced {opening!r} in {text[:80]!r}")
+
+
+def _split_top(text: str) -> list[str]:
+    """Split at the commas outside any brackets."""
+    parts, depth, cur = [], 0, ""
+    for ch in text:
+        depth += (ch in "([{") - (ch in ")]}")
+        if ch == "," and depth == 0:
+            parts.append(cur.strip())
+            cur = ""
+        else:
+            cur += ch
+    return parts + [cur.strip()] if cur.strip() else parts
+
+
+@dataclass
+class HloInstruction:
+    name: str
+    shape: str  # the result's shape text
+    opcode: str
+    operands: list  # operand instruction names, in order
+    args: str  # the text inside the operand parentheses (a parameter's number)
+    attrs: str  # everything after the operand list
+    root: bool = False
+
+    def attr(self, key: str) -> str:
+        """The computation (or word) of `key=%name`, or ''."""
+        m = re.search(r"(?:^|[\s,])" + re.escape(key) + r"=%?([\w.\-]+)", self.attrs)
+        return m.group(1) if m else ""
+
+    def called(self, key: str) -> list[str]:
+        """The computations of a `key={%a, %b}` list (a conditional's branches)."""
+        m = re.search(r"(?:^|[\s,])" + re.escape(key) + r"=\{([^}]*)\}", self.attrs)
+        return [p.strip().lstrip("%") for p in m.group(1).split(",") if p.strip()] if m else []
+
+
+def parse_hlo_instruction(line: str) -> HloInstruction | None:
+    """One instruction line of an HLO module's text, or None for anything else."""
+    line = line.strip()
+    root = line.startswith("ROOT ")
+    line = line[5:] if root else line
+    m = re.match(r"%?([\w.\-]+) = ", line)
+    if not m:
+        return None
+    name, rest = m.group(1), line[m.end():]
+    end = _closing(rest, 0) + 1 if rest.startswith("(") else rest.find(" ")  # a tuple shape, or up to a space
+    if end <= 0:
+        return None
+    shape, rest = rest[:end], rest[end:].lstrip()
+    m = re.match(r"([\w\-]+)\(", rest)
+    if not m:
+        return None
+    close = _closing(rest, m.end() - 1)
+    args = rest[m.end(): close]
+    operands = []
+    for part in _split_top(args):
+        token = part.split()[-1] if part.split() else ""
+        if token.startswith("%"):
+            operands.append(token[1:])
+    return HloInstruction(name, shape, m.group(1), operands, args, rest[close + 1:], root)
+
+
+def parse_hlo_module(text: str) -> tuple[dict[str, list[HloInstruction]], str]:
+    """An optimised HLO module's text (`Compiled.as_text()`) -> ({computation: instructions}, entry name)."""
+    comps: dict[str, list[HloInstruction]] = {}
+    entry, current = "", None
+    for raw in text.splitlines():
+        line = raw.strip()
+        if current is None:
+            m = re.match(r"(ENTRY )?%?([\w.\-]+) \(.*\{$", line)
+            if m and " = " not in line.split("(", 1)[0]:
+                current = m.group(2)
+                comps[current] = []
+                entry = current if m.group(1) else entry
+            continue
+        if line == "}":
+            current = None
+            continue
+        inst = parse_hlo_instruction(line)
+        if inst is not None:
+            comps[current].append(inst)
+    if not entry:
+        raise ValueError("HLO text: no ENTRY computation")
+    return comps, entry
+
+
+def trip_count(inst: HloInstruction) -> int | None:
+    """A while loop's trip count, where XLA knows it (its backend_config's known_trip_count)."""
+    m = re.search(r'"known_trip_count":\{"n":"(\d+)"', inst.attrs)
+    return int(m.group(1)) if m else None
+
+
+@dataclass
+class StepBytes:
+    per_step: float  # bytes of one gradient step
+    how: str  # which loop, and how it was found
+    loop: HloInstruction | None = None  # that while loop (None: no loop)
+
+
+class HloBytes:
+    """HBM traffic of an optimised HLO module (`Compiled.as_text()`), counted instruction by instruction.
+
+    Each top-level instruction of a computation (a fusion, a library call such as a cuBLAS GEMM, a copy, ...)
+    reads its operands from memory and writes its result: it counts the byte sizes of its operands and of its
+    result. Not counted: parameter, tuple, get-tuple-element, constant, bitcast and the other instructions
+    that move no data (NO_TRAFFIC); a fusion's internals (on chip). Called computations count as they run: a
+    while loop's body and condition times its known trip count (once, and `unknown_trips` counts it, where
+    XLA does not know it), the largest branch of a conditional, a call's (a GPU command buffer's) computation
+    once. Instructions that touch only part of an operand count that part, as XLA's own cost analysis does:
+    a gather or dynamic-slice reads what it returns (not the whole operand: a replay buffer is GBs), a
+    dynamic-update-slice or scatter writes its update in place (the buffer it updates is neither read nor
+    written whole); inside a fusion, a fused parameter read only through such slices counts the slices, and
+    a root dynamic-update-slice on a parameter counts its update. A custom-call's trailing u8/s8 scratch
+    result (cuBLAS's workspace) is not counted.
+    """
+
+    def __init__(self, text: str):
+        self.comps, self.entry = parse_hlo_module(text)
+        self.unknown_trips = 0
+        self._memo: dict[str, float] = {}
+
+    # -- one instruction
+    def instruction_bytes(self, inst: HloInstruction, shapes: dict[str, str]) -> float:
+        """Bytes one execution of a top-level instruction reads and writes (called computations excluded)."""
+        op = inst.opcode
+        sizes = [shape_bytes(shapes.get(o, "")) for o in inst.operands]
+        if op in NO_TRAFFIC or op.endswith(("-done", "-update")) or op in ("while", "conditional", "call"):
+            return 0.0
+        if op.endswith("-start"):  # an async copy (an async computation is counted as called)
+            return 0.0 if inst.attr("calls") else 2.0 * sum(sizes)
+        if op in _SLICING:  # read what it returns, and its indices; write its result
+            return 2.0 * shape_bytes(inst.shape) + sum(sizes[1:])
+        if op == "dynamic-update-slice":  # read the update and the indices, write the update
+            return 2.0 * sizes[1] + sum(sizes[2:])
+        if op == "scatter":  # operands, indices, updates (one operand)
+            return sum(sizes[1:]) + sizes[-1]
+        if op == "fusion":
+            return self._fusion_bytes(inst, sizes)
+        result = shape_bytes(inst.shape)
+        if op == "custom-call" and inst.shape.startswith("("):
+            elems = _split_top(inst.shape[1:-1])
+            if len(elems) > 1 and re.match(r"[su]8\[\d+\]", elems[-1]):
+                result -= shape_bytes(elems[-1])
+        return sum(sizes) + result
+
+    def _fusion_bytes(self, inst: HloInstruction, sizes: list[float]) -> float:
+        fused = self.comps.get(inst.attr("calls"))
+        if not fused:
+            return sum(sizes) + shape_bytes(inst.shape)
+        by_name = {i.name: i for i in fused}
+        users: dict[str, list[tuple[HloInstruction, int]]] = {}
+        for i in fused:
+            for pos, o in enumerate(i.operands):
+                users.setdefault(o, []).append((i, pos))
+
+        def through_bitcasts(name):  # the value a chain of bitcasts views
+            while name in by_name and by_name[name].opcode == "bitcast":
+                name = by_name[name].operands[0]
+            return by_name.get(name)
+
+        root = next((i for i in fused if i.root), fused[-1])
+        outs = [through_bitcasts(o) for o in (root.operands if root.opcode == "tuple" else [root.name])]
+        in_place = {o.name for o in outs if o is not None and o.opcode in _IN_PLACE
+                    and getattr(through_bitcasts(o.operands[0]), "opcode", "") == "parameter"}
+
+        def read(name: str) -> float:  # bytes read of a fused value: inf where it is read whole
+            total = 0.0
+            for user, pos in users.get(name, []):
+                if user.opcode == "bitcast":
+                    total += read(user.name)
+                elif user.opcode in _SLICING and pos == 0:
+                    total += shape_bytes(user.shape)
+                elif user.name in in_place and pos == 0:
+                    pass  # updated in place: the update is counted as written
+                else:
+                    return float("inf")
+            return total
+
+        params = {int(i.args): i for i in fused if i.opcode == "parameter"}
+        total = 0.0
+        for k, size in enumerate(sizes):
+            total += min(size, read(params[k].name)) if k in params else size
+        shapes = {i.name: i.shape for i in fused}
+        for out in outs:
+            if out is not None and out.name in in_place:
+                update = out.operands[1] if out.opcode == "dynamic-update-slice" else out.operands[-1]
+                total += shape_bytes(shapes.get(update, ""))
+            elif out is not None:
+                total += shape_bytes(out.shape)
+        return total
+
+    # -- computations
+    def computation_bytes(self, comp: str) -> float:
+        """Bytes of one execution of a computation, its called computations included."""
+        if comp not in self._memo:
+            shapes = {i.name: i.shape for i in self.comps[comp]}
+            self._memo[comp] = sum(self.instruction_bytes(i, shapes) + self.called_bytes(i)
+                                   for i in self.comps[comp])
+        return self._memo[comp]
+
+    def called_bytes(self, inst: HloInstruction) -> float:
+        """Bytes of the computations an instruction runs (fusions' are on chip: none)."""
+        op = inst.opcode
+        if op == "while":
+            trips = trip_count(inst)
+            if trips is None:
+                self.unknown_trips += 1
+            return (trips or 1) * (self.computation_bytes(inst.attr("body")) +
+                                   self.computation_bytes(inst.attr("condition")))
+        if op == "conditional":
+            branches = inst.called("branch_computations") or [
+                c for c in (inst.attr("true_computation"), inst.attr("false_computation")) if c]
+            return max((self.computation_bytes(b) for b in branches), default=0.0)
+        if op == "call" or (op.endswith("-start") and inst.attr("calls")):
+            return self.computation_bytes(inst.attr("to_apply") or inst.attr("calls"))
+        return 0.0
+
+    def breakdown(self, comp: str) -> list[tuple[str, str, float]]:
+        """(name, opcode, bytes with its called computations) of each instruction of a computation."""
+        shapes = {i.name: i.shape for i in self.comps[comp]}
+        return [(i.name, i.opcode, self.instruction_bytes(i, shapes) + self.called_bytes(i))
+                for i in self.comps[comp]]
+
+    def outer_loops(self, comp: str | None = None) -> list[HloInstruction]:
+        """The while loops a computation runs outside any other loop (through calls and conditionals)."""
+        found = []
+        for i in self.comps[comp or self.entry]:
+            if i.opcode == "while":
+                found.append(i)
+            elif i.opcode == "conditional":
+                branches = i.called("branch_computations") or [i.attr("true_computation"),
+                                                                i.attr("false_computation")]
+                for b in branches:
+                    found += self.outer_loops(b) if b else []
+            elif i.opcode == "call" or (i.opcode.endswith("-start") and i.attr("calls")):
+                found += self.outer_loops(i.attr("to_apply") or i.attr("calls"))
+        return found
+
+    def step_bytes(self, steps: int) -> StepBytes:
+        """Bytes of one of `steps` loop trips: the body of the outer while loop that runs the steps.
+
+        That loop is the outer loop whose known trip count divides `steps` (XLA may unroll it, a trip then
+        running steps / trips of them) with the most bytes in all; where no trip count is known, the outer
+        loop with the most bytes a trip, taken to run `steps` times; with no loop at all (XLA removes a loop
+        of one trip), the whole program over `steps`.
+        """
+        loops = []
+        for w in self.outer_loops():
+            body = self.computation_bytes(w.attr("body")) + self.computation_bytes(w.attr("condition"))
+            loops.append((w, trip_count(w), body))
+        known = [(w, n, b) for w, n, b in loops if n and steps % n == 0]
+        if known:
+            w, n, b = max(known, key=lambda t: t[1] * t[2])
+            return StepBytes(n * b / steps, f"body of {w.name} ({n} trips)", w)
+        if loops:
+            w, _, b = max(loops, key=lambda t: t[2])
+            return StepBytes(b, f"body of {w.name} (trip count unknown: taken as {steps})", w)
+        return StepBytes(self.computation_bytes(self.entry) / steps, f"whole program / {steps} (no loop)")
+
+
+def loop_body_counted_once(compiled: bool = False, key: str = "flops") -> bool:
     """Whether XLA's cost analysis (of the lowered HLO, or of the compiled program) counts a while
-    loop's body once, not once per trip.
+    loop's body once, not once per trip, in its figure `key` ("flops" or "bytes accessed").
 
     Probed on a scan of 8 matmuls against one matmul (both compile in milliseconds).
     """
     x = jnp.ones((64, 64))
-    one = flop_count(lambda a: a @ a, x, compiled=compiled)
-    loop = flop_count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0], x, compiled=compiled)
+    one = flop_count(lambda a: a @ a, x, compiled=compiled, key=key)
+    loop = flop_count(lambda a: jax.lax.scan(lambda c, _: (c @ a, None), a, None, length=8)[0], x,
+                      compiled=compiled, key=key)
     return loop < 4 * one
 
 
@@ -394,15 +714,17 @@ def _best_s(fn, *args, repeats: int, chain: int = 1) -> float:
     return best
 
 
-def matmul_ceiling(shape: tuple[int, int, int, int], precision: str, repeats: int = 5) -> float:
-    """FLOP/s of a [b, m, k] x [b, k, n] float32 matmul at `precision` (b = 1: a plain matmul).
+def matmul_ceiling(shape: tuple[int, int, int, int], precision: str, dtype: str = "float32",
+                   repeats: int = 5) -> float:
+    """FLOP/s of a [b, m, k] x [b, k, n] matmul at `precision`, its inputs and result of `dtype` (the run's
+    compute_dtype: flax's Dense multiplies bfloat16 inputs into a bfloat16 result) (b = 1: a plain matmul).
 
     Small shapes run as a scan of dependent products, so launch overhead does not count against them.
     """
     b, m, k, n = shape
     ka, kb = jax.random.split(jax.random.PRNGKey(0))
-    a = jax.random.normal(ka, (b, m, k), jnp.float32)
-    w = jax.random.normal(kb, (b, k, n), jnp.float32) / np.sqrt(k)
+    a = jax.random.normal(ka, (b, m, k), jnp.float32).astype(dtype)
+    w = (jax.random.normal(kb, (b, k, n), jnp.float32) / np.sqrt(k)).astype(dtype)
     flop = 2.0 * b * m * k * n
     iters = min(4096, max(1, int(2e11 // flop)))  # each timed call does >= ~0.2 TFLOP (tiny shapes: 4096 products)
     mm = lambda x: jnp.matmul(x, w, precision=precision)  # noqa: E731
@@ -444,10 +766,35 @@ class TrainerFigures:
     peak_gib: str
     epochs: int
     grad_steps: int
+    xla_step_bytes: float = float("nan")  # all seeds, one gradient step: XLA's cost analysis (nan: empty)
+    xla_body_once: bool = False  # XLA counts a loop's body once: its figure is no step's (see step_bytes)
+    hlo_step_bytes: float = float("nan")  # the same, counted on the optimised HLO (HloBytes.step_bytes)
+    hlo_how: str = ""  # which loop the HLO count took as the step
+    sequential_steps: int = 0  # the rollout's sequential env steps: 2 passes x H
 
     @property
     def steps_per_s(self) -> float:
         return self.grad_steps / self.train_s
+
+    @property
+    def step_s(self) -> float:
+        """One gradient step's share of the measured train phase (its buffer writes included)."""
+        return self.train_s / self.grad_steps
+
+    @property
+    def step_bytes(self) -> tuple[float, str]:
+        """(bytes of one gradient step, their source): XLA's cost analysis where it has a figure of a step
+        (it counts every trip of the loop, so the phase's figure over G is one step's share), else the HLO
+        count. Where XLA counts a loop's body once, its figure of the phase is one step's body with its inner
+        loops' bodies once each, plus the phase's work outside the loop: no step's, so the HLO count it is."""
+        if np.isfinite(self.xla_step_bytes) and not self.xla_body_once:
+            return self.xla_step_bytes, "XLA"
+        return self.hlo_step_bytes, "HLO count"
+
+    @property
+    def rollout_step_ms(self) -> float:
+        """Milliseconds of the rollout per sequential control step (all its episodes side by side)."""
+        return 1e3 * self.rollout_s / self.sequential_steps if self.sequential_steps else float("nan")
 
     @property
     def projected_s(self) -> float:
@@ -479,6 +826,18 @@ def timed_epoch_kind(cfg) -> str:
         return "an evaluation epoch (its rollout runs the evaluation episodes beside the collection)"
     return (f"a non-evaluation epoch (eval_every {cfg.eval_every}: its rollout is the collection alone, no "
             "evaluation episodes)")
+
+
+def rollout_batch(cfg, sizes) -> int:
+    """B of `passes.layout`: the episodes side by side in each of the timed rollout's two passes, for one
+    seed (the next epoch's collection, beside the evaluation's episodes on an evaluation epoch:
+    timed_epoch_kind)."""
+    from globex_jax.passes import layout
+    from globex_jax.trainer import is_eval_epoch
+
+    T = cfg.num_test_tasks if bool(is_eval_epoch(0, cfg)) else 0
+    D, E = cfg.tasks_per_epoch, cfg.exploration_episodes
+    return layout(D, sizes.prior_slots, sizes.posterior_slots, T, E)[0]
 
 
 def config_from(args):
@@ -544,7 +903,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
     # The table's count is the jaxpr's matmuls (matmul_flops), the same on every backend. XLA's counts
     # are printed beside it: of the lowered module (empty on a GPU with jax 0.11) and of the compiled
     # program (on a GPU it misses the library and Triton matmuls).
-    flops = nan
+    flops = xla_bytes = hlo_bytes = nan
+    hlo_how = ""
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
         flops = matmul_flops(programs["train"][0], *programs["train"][1])
@@ -553,6 +913,22 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         xla = [f"{x / per:.2f}" if x > 0 else "n/a" for x in xla]
         _progress(f"train phase GFLOP per step and seed: {flops / per:.2f} in matmuls (jaxpr); XLA's cost "
                   f"analysis {xla[0]} (lowered), {xla[1]} (compiled for {jax.devices()[0].platform})")
+        # HBM bytes of one step: XLA's "bytes accessed" of the compiled phase (its loop body counted once, or
+        # every trip: then over G), and the count of the step loop's body in the optimised HLO.
+        total = xla_cost(compiled["train"], "bytes accessed")
+        if total > 0:
+            xla_bytes = total if once[2] else total / G
+        hlo = HloBytes(compiled["train"].as_text())
+        step = hlo.step_bytes(G)
+        unknown = f"; {hlo.unknown_trips} inner loop(s) of unknown trip count counted once"
+        hlo_bytes, hlo_how = step.per_step, step.how + (unknown if hlo.unknown_trips else "")
+        _progress(f"train step HBM MB (all seeds): XLA's bytes accessed "
+                  f"{f'{xla_bytes / 1e6:.3f}' if total > 0 else 'n/a'} "
+                  f"({'the phase, loop body once' if once[2] else 'the phase / G'}), HLO count "
+                  f"{hlo_bytes / 1e6:.3f} ({hlo_how})")
+        top = sorted(hlo.breakdown(step.loop.attr("body")) if step.loop else [], key=lambda r: -r[2])[:5]
+        if top:
+            _progress("largest in the step: " + ", ".join(f"{n} ({op}) {b / 1e6:.3f} MB" for n, op, b in top))
     best = {name: float("inf") for name in phases}
     for i in range(repeats + 1):  # the first round warms up (first executions allocate)
         for name in phases:
@@ -573,6 +949,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool],
         epoch_s=epoch_s, rollout_s=best["rollout"], train_s=best["train"],
         train_flops=flops, collect_env_steps=env_steps, peak_gib=peak_memory_gib(jax.devices()[0]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
+        xla_step_bytes=xla_bytes, xla_body_once=once[2], hlo_step_bytes=hlo_bytes, hlo_how=hlo_how,
+        sequential_steps=2 * s.H,
     )
     del states
     return figures
@@ -588,6 +966,22 @@ def parse_counts(text: str) -> list[int]:
     return counts
 
 
+def hbm_bandwidth(gbs: float | None, device) -> tuple[float | None, str]:
+    """(HBM GB/s the train step is measured against, where that figure comes from): `--hbm-gbs` if given;
+    else 4800 on an H200 and 3350 (an H100 SXM's 3.35 TB/s) on any other GPU; none on a CPU."""
+    if gbs:
+        return gbs, f"{gbs:,.0f} GB/s (--hbm-gbs)"
+    if device.platform == "cpu":
+        return None, "none on a CPU (--hbm-gbs sets one)"
+    if "H200" in device.device_kind:
+        return 4800.0, "4,800 GB/s (an H200's 4.8 TB/s; --hbm-gbs sets another)"
+    return 3350.0, "3,350 GB/s (an H100's 3.35 TB/s; --hbm-gbs sets another)"
+
+
+def _num(x: float, spec: str, none: str = "n/a") -> str:
+    return format(x, spec) if x is not None and np.isfinite(x) else none
+
+
 def run_trainer(args) -> int:
     from globex_jax.trainer import sizes_for
 
@@ -598,60 +992,111 @@ def run_trainer(args) -> int:
     env, cfg = config_from(args)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
-    prec = cfg.matmul_precision
+    if args.hbm_gbs is not None and not args.hbm_gbs > 0:
+        raise ValueError(f"--hbm-gbs: a positive bandwidth in GB/s, got {args.hbm_gbs}")
+    prec, dtype = cfg.matmul_precision, cfg.compute_dtype
     widest = max(cfg.rl_hidden)
     rows_step = cfg.meta_batch * cfg.batch_size
-    once = (loop_body_counted_once(compiled=False), loop_body_counted_once(compiled=True))
-    # an 8192^3 float32 product takes many seconds on a CPU
-    n = args.ceiling_size or (1024 if jax.devices()[0].platform == "cpu" else 8192)
-    big = matmul_ceiling((1, n, n, n), prec)
-    print(f"ceiling {n}^3 float32 matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
+    once = (loop_body_counted_once(compiled=False), loop_body_counted_once(compiled=True),
+            loop_body_counted_once(compiled=True, key="bytes accessed"))
+    device = jax.devices()[0]
+    bandwidth, bandwidth_note = hbm_bandwidth(args.hbm_gbs, device)
+    # an 8192^3 product takes many seconds on a CPU
+    n = args.ceiling_size or (1024 if device.platform == "cpu" else 8192)
+    big = matmul_ceiling((1, n, n, n), prec, dtype)
+    print(f"ceiling {n}^3 {dtype} matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
+    s = sizes_for(cfg, env)
+    B = rollout_batch(cfg, s)
+    floor_env = env.name in MJX_ENVS and "rollout" in phases and not args.no_floor
+    floor_steps = min(s.H, 100)
 
     header = (
         "| seeds | compile epoch s | compile rollout / train s | init s | epoch s | rollout s | train s "
         "| train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
+        "| HBM MB/step: XLA / HLO count | HBM GB/s (from) | % of HBM "
+        "| rollout ms/seq step | floor ms/step (batch) | rollout / floor "
         "| collected env steps/s of rollout | peak GiB | projected run |"
     )
-    rows = [header, "|" + "---|" * 15]
-    shapes = []
+    rows = [header, "|" + "---|" * 21]
+    shapes, loops = [], []
     print(header, flush=True)
     for count in counts:
         shape = (count, rows_step, widest, widest)
-        step_ceiling = matmul_ceiling(shape, prec)
+        step_ceiling = matmul_ceiling(shape, prec, dtype)
         shapes.append(f"{count} x [{rows_step}, {widest}] x [{widest}, {widest}]: {step_ceiling / 1e12:.1f} TFLOP/s")
         f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused, phases)
         achieved = f.train_flops / f.train_s
+        step_bytes, source = f.step_bytes
+        gbs = step_bytes / f.step_s / 1e9
+        if f.hlo_how:
+            loops.append(f"{count} seed(s): {f.hlo_how}")
+        floor_ms = float("nan")
+        if floor_env:
+            _progress(f"floor: raw mjx.step at batch {count} x {B}, {floor_steps} steps a scan")
+            floor = bench_floor(env, count * B, floor_steps, jax.random.PRNGKey(0))
+            for _ in range(args.repeats):
+                floor.sample()
+            floor_ms = floor.best_ms
+            del floor
+        floor_cell = f"{_num(floor_ms, '.3f')} ({count * B})" if floor_env else "n/a"
         row = (
             f"| {f.seeds} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
             f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.rollout_s:.3f} | {f.train_s:.3f} "
             f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
             f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
+            f"| {_num(f.xla_step_bytes / 1e6, '.2f')} / {_num(f.hlo_step_bytes / 1e6, '.2f')} "
+            f"| {_num(gbs, ',.1f')} ({source}) | {_num(100 * gbs / bandwidth if bandwidth else None, '.1f')} "
+            f"| {_num(f.rollout_step_ms, '.3f')} "
+            f"| {floor_cell} "
+            f"| {_num(f.rollout_step_ms / floor_ms, '.2f')} "
             f"| {f.collect_env_steps / f.rollout_s:,.0f} | {f.peak_gib} | {_hms(f.projected_s)} |"
         )
         rows.append(row)
         print(row, flush=True)
 
     command = "python -m experiments.speed " + " ".join(args.argv)
-    s = sizes_for(cfg, env)
+    no_floor = ("the env is pure JAX (no MJX step)" if env.name not in MJX_ENVS else
+                "--no-floor" if args.no_floor else "no rollout phase timed")
     lines = [
         f"- versions: {versions()}",
         f"- command: `{command}`; git commit: {git_commit()}",
-        f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}; {cfg.epochs} epochs of "
+        f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
+        f"{dtype}; {cfg.epochs} epochs of "
         f"{cfg.tasks_per_epoch} x ({s.prior_slots} + {s.posterior_slots}) slots of {s.H} steps, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "
         f"every {cfg.eval_every} epoch(s)",
         f"- epoch s and rollout s time epoch 0: {timed_epoch_kind(cfg)}",
-        f"- ceilings at {prec}: {n}^3 float32 matmul {big / 1e12:.1f} TFLOP/s; step shape "
+        f"- ceilings at {prec}, {dtype} inputs and result: {n}^3 matmul {big / 1e12:.1f} TFLOP/s; step shape "
         + "; ".join(shapes),
         "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (the next "
         "epoch's collection, beside this epoch's evaluation on an evaluation epoch: 2 x H sequential steps) and "
         "train s (write + gradient steps): best of {r} runs of each phase, compiled apart; train steps/s: "
-        "gradient steps of one seed per second (each step updates every vmapped seed); GFLOP/step: per seed, the matmuls of the train phase's jaxpr after "
+        "gradient steps of one seed per second (each step updates every vmapped seed); GFLOP/step: per seed, "
+        "the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
         "beside the run); projected run: init + compile + epochs x "
         "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(r=args.repeats),
-    ]
+        "- HBM MB/step: one gradient step of all seeds. XLA: the compiled train phase's cost-analysis "
+        + ("`bytes accessed` as it is (XLA counts a loop's body once here, inner loops' too, so the figure "
+           "is no step's: one step's body, its inner loops once, plus the phase's work outside the step "
+           "loop; shown, not used)" if once[2] else
+           "`bytes accessed` over grad_steps_per_epoch (XLA counts every trip of a loop here; the phase's "
+           "buffer writes are spread over the steps)")
+        + "; n/a where the analysis is empty. HLO count: in the optimised HLO (`Compiled.as_text()`), the "
+        "body of the while loop that runs the steps, every top-level instruction's operands and result "
+        "(fusions, library calls, copies; parameter, tuple, get-tuple-element, constant and bitcast "
+        "excluded; gathers, dynamic slices and in-place updates count the part they touch, as XLA's "
+        "analysis does; inner loops times their trip counts: `HloBytes`). HBM GB/s: XLA's figure where it "
+        "has one of a step, else the HLO count (the cell names which), over train s / grad_steps_per_epoch; "
+        "% of HBM: of " + bandwidth_note,
+        "- rollout ms/seq step: rollout s over its 2 x H = {} sequential control steps; floor ms/step: the "
+        "raw mjx.step floor (`speed envs`' floor: n_frames mjx.step calls on the task's model, random "
+        "controls, scans of {} steps, best of {} samples) at the rollout's batch, seeds x B = seeds x {} "
+        "episodes side by side in a pass (passes.layout); {}".format(
+            2 * s.H, floor_steps, args.repeats, B,
+            "rollout / floor: their ratio" if floor_env else f"n/a here: {no_floor}"),
+    ] + ([f"- the HLO count's step loop: {'; '.join(loops)}"] if loops else [])
     _report(f"trainer: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
     return 0
 
@@ -882,6 +1327,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="phases to compile and time apart (a subset of rollout,train)")
     p.add_argument("--no-fused", action="store_true",
                    help="skip the fused epoch (its compile); the epoch time is then the phases' sum")
+    p.add_argument("--hbm-gbs", type=float, default=None, metavar="GB/S",
+                   help="HBM bandwidth the train step's bytes are measured against (default: 3350, an H100's "
+                        "3.35 TB/s; 4800 on an H200; none on a CPU)")
+    p.add_argument("--no-floor", action="store_true",
+                   help="skip the raw mjx.step floor at the rollout's batch (MJX envs)")
     p.add_argument("--out", default="", metavar="FILE",
                    help="markdown file to append the table to (default: print only)")
     p.set_defaults(func=run_trainer)
