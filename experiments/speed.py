@@ -670,9 +670,9 @@ class HloBytes:
         """Bytes of one of `steps` loop trips: the body of the outer while loop that runs the steps.
 
         That loop is the outer loop whose known trip count divides `steps` (XLA may unroll it, a trip then
-        running steps / trips of them) with the most bytes in all; where no trip count is known, the outer
-        loop with the most bytes a trip, taken to run `steps` times; with no loop at all (XLA removes a loop
-        of one trip), the whole program over `steps`.
+        running steps / trips of them) with the most bytes in all; where no such trip count is known, the
+        outer loop with the most bytes a trip, a trip taken as one step; with no loop at all (XLA removes a
+        loop of one trip), the whole program over `steps`.
         """
         loops = []
         for w in self.outer_loops():
@@ -683,8 +683,9 @@ class HloBytes:
             w, n, b = max(known, key=lambda t: t[1] * t[2])
             return StepBytes(n * b / steps, f"body of {w.name} ({n} trips)", w)
         if loops:
-            w, _, b = max(loops, key=lambda t: t[2])
-            return StepBytes(b, f"body of {w.name} (trip count unknown: taken as {steps})", w)
+            w, n, b = max(loops, key=lambda t: t[2])
+            why = f"its trip count {n} does not divide {steps}" if n else "trip count unknown"
+            return StepBytes(b, f"body of {w.name} ({why}: taken as one step a trip)", w)
         return StepBytes(self.computation_bytes(self.entry) / steps, f"whole program / {steps} (no loop)")
 
 

@@ -188,3 +188,219 @@ def test_trainer_tool_writes_no_persistent_cache(tmp_path):
     assert done.returncode == 0, done.stderr[-2000:]
     assert "| 1 |" in done.stdout  # the table row was printed
     assert not cache.exists() or not any(cache.iterdir()), sorted(p.name for p in cache.iterdir())
+
+
+# ------------------------------------------------------------------ roofline: HBM bytes, ceilings, floor
+
+HAND_HLO = """HloModule hand, entry_computation_layout={(f32[100,8]{1,0}, f32[16,8]{1,0})->f32[10]{0}}
+
+%fused_slice (param_0: f32[100,8], param_1: s32[]) -> f32[1,8] {
+  %param_0 = f32[100,8]{1,0} parameter(0)
+  %param_1 = s32[] parameter(1)
+  %c0 = s32[] constant(0)
+  ROOT %ds = f32[1,8]{1,0} dynamic-slice(%param_0, %param_1, %c0), dynamic_slice_sizes={1,8}
+}
+
+%fused_dus (param_0: f32[100,8], param_1: f32[1,8], param_2: s32[]) -> f32[100,8] {
+  %param_0 = f32[100,8]{1,0} parameter(0)
+  %param_1 = f32[1,8]{1,0} parameter(1)
+  %param_2 = s32[] parameter(2)
+  %neg = f32[1,8]{1,0} negate(%param_1)
+  %c0 = s32[] constant(0)
+  ROOT %dus = f32[100,8]{1,0} dynamic-update-slice(%param_0, %neg, %param_2, %c0)
+}
+
+%fused_add (param_0: f32[16,8], param_1: f32[16,8]) -> f32[16,8] {
+  %param_0 = f32[16,8]{1,0} parameter(0)
+  %param_1 = f32[16,8]{1,0} parameter(1)
+  ROOT %add = f32[16,8]{1,0} add(%param_0, %param_1)
+}
+
+%body (arg: (s32[], f32[100,8], f32[16,8], f32[8,4])) -> (s32[], f32[100,8], f32[16,8], f32[8,4]) {
+  %arg = (s32[], f32[100,8]{1,0}, f32[16,8]{1,0}, f32[8,4]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%arg), index=0
+  %buf = f32[100,8]{1,0} get-tuple-element(%arg), index=1
+  %x = f32[16,8]{1,0} get-tuple-element(%arg), index=2
+  %w = f32[8,4]{1,0} get-tuple-element(%arg), index=3
+  %row = f32[1,8]{1,0} fusion(%buf, %i), kind=kLoop, calls=%fused_slice
+  %gemm = (f32[16,4]{1,0}, s8[1024]{0}) custom-call(f32[16,8]{1,0} %x, f32[8,4]{1,0} %w), custom_call_target="__cublas$gemm", backend_config={"alpha_real":1}
+  %y = f32[16,4]{1,0} get-tuple-element(%gemm), index=0
+  %idx = s32[4,1]{1,0} iota(), iota_dimension=0
+  %g = f32[4,8]{1,0} gather(%buf, %idx), offset_dims={1}, collapsed_slice_dims={0}, start_index_map={0}, index_vector_dim=1, slice_sizes={1,8}
+  %x2 = f32[16,8]{1,0} fusion(%x, %x), kind=kLoop, calls=%fused_add, metadata={op_name="jit(f)/add(x)"}
+  %buf2 = f32[100,8]{1,0} fusion(%buf, %row, %i), kind=kLoop, calls=%fused_dus
+  %cp = f32[16,8]{1,0} copy(%x2)
+  %bc = f32[128]{0} bitcast(%cp)
+  %one = s32[] constant(1)
+  %i2 = s32[] add(%i, %one)
+  ROOT %t = (s32[], f32[100,8]{1,0}, f32[16,8]{1,0}, f32[8,4]{1,0}) tuple(%i2, %buf2, %cp, %w)
+}
+
+%cond (arg: (s32[], f32[100,8], f32[16,8], f32[8,4])) -> pred[] {
+  %arg = (s32[], f32[100,8]{1,0}, f32[16,8]{1,0}, f32[8,4]{1,0}) parameter(0)
+  %i = s32[] get-tuple-element(%arg), index=0
+  %n = s32[] constant(10)
+  ROOT %lt = pred[] compare(%i, %n), direction=LT
+}
+
+%body2 (a: (f32[10])) -> (f32[10]) {
+  %a = (f32[10]{0}) parameter(0)
+  %v = f32[10]{0} get-tuple-element(%a), index=0
+  %n = f32[10]{0} negate(%v)
+  ROOT %t = (f32[10]{0}) tuple(%n)
+}
+
+%cond2 (a: (f32[10])) -> pred[] {
+  %a = (f32[10]{0}) parameter(0)
+  ROOT %c = pred[] constant(false)
+}
+
+%branch_a (p: f32[10]) -> f32[10] {
+  %p = f32[10]{0} parameter(0)
+  ROOT %n = f32[10]{0} negate(%p)
+}
+
+%branch_b (p: f32[10]) -> f32[10] {
+  %p = f32[10]{0} parameter(0)
+  %e = f32[10]{0} exponential(%p)
+  ROOT %m = f32[10]{0} multiply(%e, %e)
+}
+
+%command_buffer (p: f32[16,8]) -> f32[16,8] {
+  %p = f32[16,8]{1,0} parameter(0)
+  ROOT %cp = f32[16,8]{1,0} copy(%p)
+}
+
+ENTRY %main (p0: f32[100,8], p1: f32[16,8], p2: f32[8,4], v: f32[10], k: s32[]) -> f32[10] {
+  %p0 = f32[100,8]{1,0} parameter(0), metadata={op_name="p0"}
+  %p1 = f32[16,8]{1,0} parameter(1)
+  %p2 = f32[8,4]{1,0} parameter(2)
+  %v = f32[10]{0} parameter(3)
+  %k = s32[] parameter(4)
+  %z = s32[] constant(0)
+  %init = (s32[], f32[100,8]{1,0}, f32[16,8]{1,0}, f32[8,4]{1,0}) tuple(%z, %p0, %p1, %p2)
+  %loop = (s32[], f32[100,8]{1,0}, f32[16,8]{1,0}, f32[8,4]{1,0}) while(%init), condition=%cond, body=%body, backend_config={"known_trip_count":{"n":"10"}}
+  %cmd = f32[16,8]{1,0} call(%p1), to_apply=%command_buffer
+  %c = f32[10]{0} conditional(%k, %v, %v), branch_computations={%branch_a, %branch_b}
+  %t2 = (f32[10]{0}) tuple(%c)
+  %w2 = (f32[10]{0}) while(%t2), condition=%cond2, body=%body2
+  ROOT %out = f32[10]{0} get-tuple-element(%w2), index=0
+}
+"""
+
+# The hand count of HAND_HLO's loop body, instruction by instruction (4-byte elements):
+BODY = {
+    "row": 4 * 8 + 4 + 4 * 8,  # a row read through the fused dynamic slice (not the [100, 8] buffer), index, row out
+    "gemm": 4 * (16 * 8 + 8 * 4 + 16 * 4),  # operands and result; the s8 workspace excluded
+    "idx": 4 * 4,  # iota: its result
+    "g": 2 * 4 * (4 * 8) + 4 * 4,  # gather: the 4 rows read and written, the indices read
+    "x2": 3 * 4 * 16 * 8,  # two operands and the result
+    "buf2": 4 * 8 + 4 + 4 * 8,  # in place: the row and index read, the row written (the buffer untouched)
+    "cp": 2 * 4 * 16 * 8,
+    "i2": 3 * 4,
+}
+COND = 4 + 4 + 1
+
+
+def test_shape_bytes():
+    assert speed.shape_bytes("f32[64,32]{1,0}") == 4 * 64 * 32
+    assert speed.shape_bytes("(f32[2]{0}, s8[16]{0})") == 24
+    assert speed.shape_bytes("bf16[4,4]{1,0:T(8,128)(2,1)}") == 32
+    assert speed.shape_bytes("pred[]") == 1 and speed.shape_bytes("f32[]") == 4
+    assert speed.shape_bytes("s4[4]{0}") == 2 and speed.shape_bytes("f8e4m3fn[8]{0}") == 8
+
+
+def test_hlo_bytes_of_a_hand_written_module():
+    """Every top-level instruction's operands and result; slices and in-place updates count what they touch;
+    loops times their trip counts (once where unknown), a conditional's largest branch, a call's body."""
+    h = speed.HloBytes(HAND_HLO)
+    assert h.entry == "main"
+    body = dict((n, b) for n, _, b in h.breakdown("body"))
+    assert {n: b for n, b in body.items() if b} == BODY
+    per_trip = sum(BODY.values()) + COND
+    step = h.step_bytes(10)
+    assert step.per_step == per_trip and step.loop.name == "loop" and "10 trips" in step.how
+    # a trip count that divides the steps: the loop was unrolled, a trip runs steps / trips of them
+    assert h.step_bytes(20).per_step == per_trip / 2
+    # one that does not: a trip taken as one step, and said so
+    assert h.step_bytes(7).per_step == per_trip and "does not divide 7" in h.step_bytes(7).how
+    # the whole program: the loop 10 times, the command buffer's copy, branch_b (the larger), the loop
+    # of unknown trip count once (and counted as such)
+    assert h.computation_bytes("main") == 10 * per_trip + 2 * 4 * 16 * 8 + (80 + 120) + 80
+    assert h.unknown_trips == 1
+    assert [w.name for w in h.outer_loops()] == ["loop", "w2"]
+
+
+def test_hlo_bytes_of_a_scanned_matmul():
+    """A [64, 32] x [32, 16] matmul in a scan of 5, compiled: the step counts the matmul's operands and result,
+    the slice of xs it reads and the row of ys it writes, not the whole stacked xs and ys."""
+    import jax
+
+    w, xs = jnp.ones((32, 16)), jnp.ones((5, 64, 32))
+    compiled = jax.jit(lambda xs, w: jax.lax.scan(lambda c, x: (c, x @ w), jnp.zeros(()), xs)[1]).lower(
+        xs, w).compile()
+    h = speed.HloBytes(compiled.as_text())
+    step = h.step_bytes(5)
+    assert speed.trip_count(step.loop) == 5
+    matmul = 4 * (64 * 32 + 32 * 16 + 64 * 16)  # x, w and x @ w
+    insts = h.comps[step.loop.attr("body")]
+    shapes = {i.name: i.shape for i in insts}
+
+    def has_dot(inst):  # a dot, or a fusion of one
+        return inst.opcode == "dot" or any(i.opcode == "dot" for i in h.comps.get(inst.attr("calls"), []))
+
+    assert [h.instruction_bytes(i, shapes) for i in insts if has_dot(i)] == [matmul]
+    # + the x slice read from xs and written (once, where the matmul reads it from xs itself), the product
+    # read and its row of ys written in place; scalars (the loop counter, slice indices) at most 64 bytes
+    row, x = 4 * 64 * 16, 4 * 64 * 32
+    assert matmul + x + 2 * row <= step.per_step <= matmul + 2 * x + 2 * row + 64
+    assert step.per_step < matmul + 4 * 5 * 64 * 32  # the stacked xs is not read whole
+
+
+def test_matmul_ceiling_takes_the_compute_dtype():
+    assert speed.matmul_ceiling((1, 64, 32, 32), "highest", "bfloat16", repeats=1) > 0
+
+
+def test_hbm_bandwidth():
+    class Dev:
+        def __init__(self, platform, kind):
+            self.platform, self.device_kind = platform, kind
+
+    assert speed.hbm_bandwidth(None, Dev("cpu", "cpu"))[0] is None
+    assert speed.hbm_bandwidth(None, Dev("gpu", "NVIDIA H100 80GB HBM3"))[0] == 3350
+    assert speed.hbm_bandwidth(None, Dev("gpu", "NVIDIA H200"))[0] == 4800
+    assert speed.hbm_bandwidth(2000.0, Dev("cpu", "cpu"))[0] == 2000
+
+
+def _row(out: str, seeds: int = 1) -> dict[str, str]:
+    lines = [ln for ln in out.splitlines() if ln.startswith("|")]
+    header = [c.strip() for c in lines[0].strip("|").split("|")]
+    row = next(ln for ln in lines if ln.startswith(f"| {seeds} |"))
+    return dict(zip(header, (c.strip() for c in row.strip("|").split("|"))))
+
+
+def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsys):
+    """Point robot, tiny, bfloat16: the ceilings are measured at the run's compute dtype, and the row has the
+    train step's HBM bytes (XLA's and the HLO count), GB/s and % of --hbm-gbs, and the rollout's ms per
+    sequential step; a pure-JAX env has no MJX floor."""
+    dtypes = []
+    ceiling = speed.matmul_ceiling
+    monkeypatch.setattr(speed, "matmul_ceiling", lambda shape, prec, dtype="float32", repeats=5: (
+        dtypes.append(dtype), ceiling(shape, prec, dtype, repeats=1))[1])
+    assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", "1", "--no-fused",
+                       "--repeats", "1", "--ceiling-size", "64", "--hbm-gbs", "100",
+                       "--set", "grad_steps_per_epoch=4", "--set", "compute_dtype=bfloat16"]) == 0
+    out = capsys.readouterr().out
+    assert dtypes == ["bfloat16", "bfloat16"]
+    row = _row(out)
+    xla, hlo = (float(x) for x in row["HBM MB/step: XLA / HLO count"].split(" / "))
+    assert xla > 0 and hlo > 0
+    gbs, source = row["HBM GB/s (from)"].split(" ", 1)
+    # on this CPU XLA counts a loop's body once (loop_body_counted_once), so the HLO count is the step's
+    assert source == ("(HLO count)" if speed.loop_body_counted_once(True, "bytes accessed") else "(XLA)")
+    step_s = float(row["train s"]) / 4
+    assert float(gbs) == pytest.approx((hlo if "HLO" in source else xla) / 1e3 / step_s, rel=0.05, abs=0.05)
+    assert float(row["% of HBM"]) == pytest.approx(100 * float(gbs) / 100, rel=0.05, abs=0.05)
+    assert float(row["rollout ms/seq step"]) == pytest.approx(1e3 * float(row["rollout s"]) / 40, rel=0.05)
+    assert row["floor ms/step (batch)"] == "n/a" and row["rollout / floor"] == "n/a"
+    assert "bfloat16 inputs and result" in out and "the env is pure JAX" in out
