@@ -28,11 +28,28 @@ second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
 every backend; XLA's cost analysis is printed beside it, but on a GPU it
 misses the library and Triton matmuls, and of a lowered module it can be
 empty), against two matmul ceilings measured in
-the same process at the same precision (an N^3 float32 matmul, and the
-step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]); env
-steps collected per second of rollout (its evaluation steps are not counted);
-peak device memory; and the projected full run (init + compile + epochs x
-epoch time).
+the same process at the run's matmul_precision and compute_dtype (bfloat16
+inputs and result where compute_dtype is bfloat16): an N^3 matmul, and the
+step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]; the
+train step's HBM bytes (all seeds, one gradient step), achieved GB/s over the
+measured step time (train s / grad_steps_per_epoch) and the fraction of an HBM
+bandwidth (`--hbm-gbs`; 3350 GB/s, an H100's, by default, 4800 on an H200, none
+on a CPU). The bytes come from XLA's "bytes accessed" of the compiled train
+phase where it gives a step's figure (it counts every trip of the step loop: the
+figure over grad_steps_per_epoch), else from `HloBytes`: in the optimised HLO
+(`Compiled.as_text()`), the body of the while loop that runs the steps, the byte
+sizes of every top-level instruction's operands and result (fusions, library
+GEMMs, copies; parameters, tuples, get-tuple-element, constants and bitcasts
+excluded; slices and in-place updates count the part they touch; inner loops
+times their trip counts); both are printed and the table names the one used
+(XLA's came back empty on the GPU, and on the CPU it counts a loop's body once).
+Then the rollout's ms per sequential control step (rollout s over its 2 x H
+steps: two passes of an episode scan, globex_jax/passes.py) against the raw
+mjx.step floor (`bench_floor`, as in `speed envs`) at the rollout's batch:
+seeds x B episodes side by side in a pass (`passes.layout`), and their ratio
+(n/a for the pure-JAX point robots; `--no-floor` skips it); env steps collected
+per second of rollout (its evaluation steps are not counted); peak device
+memory; and the projected full run (init + compile + epochs x epoch time).
 
 Every subcommand only prints unless `--out FILE` names a markdown file to append its table to.
 """
@@ -854,9 +871,12 @@ def config_from(args):
     return env, cfg
 
 
-def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool], fused: bool,
+def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, bool], fused: bool,
                   phases=("rollout", "train")) -> TrainerFigures:
-    """Compile and time the fused epoch and its two phases for `n_seeds` vmapped seeds."""
+    """Compile and time the fused epoch and its two phases for `n_seeds` vmapped seeds.
+
+    once: loop_body_counted_once for XLA's flops of the lowered and of the compiled program, and for its
+    bytes accessed of the compiled program."""
     from globex_jax.run import Experiment, _placed, make_specs
 
     exp = Experiment(cfg, make_specs(list(range(n_seeds)), {}), env)
@@ -1046,7 +1066,8 @@ def run_trainer(args) -> int:
             f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
             f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
             f"| {_num(f.xla_step_bytes / 1e6, '.2f')} / {_num(f.hlo_step_bytes / 1e6, '.2f')} "
-            f"| {_num(gbs, ',.1f')} ({source}) | {_num(100 * gbs / bandwidth if bandwidth else None, '.1f')} "
+            f"| {f'{gbs:,.1f} ({source})' if np.isfinite(gbs) else 'n/a'} "
+            f"| {_num(100 * gbs / bandwidth if bandwidth else None, '.1f')} "
             f"| {_num(f.rollout_step_ms, '.3f')} "
             f"| {floor_cell} "
             f"| {_num(f.rollout_step_ms / floor_ms, '.2f')} "

@@ -182,11 +182,15 @@ def test_trainer_tool_writes_no_persistent_cache(tmp_path):
                JAX_PLATFORMS="cpu")
     # cheetah-vel: building an MJX env runs (and so compiles) small JAX ops before the tool's own work starts
     cmd = [sys.executable, "-m", "experiments.speed", "trainer", "--env", "cheetah-vel", "--preset", "tiny",
-           "--seeds", "1", "--no-fused", "--phases", "rollout", "--repeats", "1", "--ceiling-size", "64", "--out", ""]
+           "--seeds", "1", "--no-fused", "--phases", "rollout", "--repeats", "1", "--ceiling-size", "64", "--out", "",
+           "--no-floor"]
     done = subprocess.run(cmd, cwd=Path(__file__).resolve().parents[1], env=env, capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
     assert "| 1 |" in done.stdout  # the table row was printed
+    row = _row(done.stdout)
+    assert row["floor ms/step (batch)"] == "n/a"  # --no-floor: one compile fewer on the CPU
+    assert row["HBM MB/step: XLA / HLO count"] == "n/a / n/a" and row["HBM GB/s (from)"] == "n/a"  # no train phase
     assert not cache.exists() or not any(cache.iterdir()), sorted(p.name for p in cache.iterdir())
 
 
@@ -382,11 +386,20 @@ def _row(out: str, seeds: int = 1) -> dict[str, str]:
 def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsys):
     """Point robot, tiny, bfloat16: the ceilings are measured at the run's compute dtype, and the row has the
     train step's HBM bytes (XLA's and the HLO count), GB/s and % of --hbm-gbs, and the rollout's ms per
-    sequential step; a pure-JAX env has no MJX floor."""
-    dtypes = []
+    sequential step against the floor at its batch (a stand-in floor: the MJX one compiles for minutes here)."""
+    dtypes, floors = [], []
     ceiling = speed.matmul_ceiling
     monkeypatch.setattr(speed, "matmul_ceiling", lambda shape, prec, dtype="float32", repeats=5: (
         dtypes.append(dtype), ceiling(shape, prec, dtype, repeats=1))[1])
+
+    class Floor:  # the raw mjx.step floor's plumbing, without an MJX compile on the CPU
+        best_ms = 0.5
+
+        def sample(self):
+            pass
+
+    monkeypatch.setattr(speed, "bench_floor", lambda env, batch, steps, key: (floors.append(batch), Floor())[1])
+    monkeypatch.setitem(speed.MJX_ENVS, "point-robot", "as if an MJX robot")
     assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", "1", "--no-fused",
                        "--repeats", "1", "--ceiling-size", "64", "--hbm-gbs", "100",
                        "--set", "grad_steps_per_epoch=4", "--set", "compute_dtype=bfloat16"]) == 0
@@ -402,5 +415,8 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     assert float(gbs) == pytest.approx((hlo if "HLO" in source else xla) / 1e3 / step_s, rel=0.05, abs=0.05)
     assert float(row["% of HBM"]) == pytest.approx(100 * float(gbs) / 100, rel=0.05, abs=0.05)
     assert float(row["rollout ms/seq step"]) == pytest.approx(1e3 * float(row["rollout s"]) / 40, rel=0.05)
-    assert row["floor ms/step (batch)"] == "n/a" and row["rollout / floor"] == "n/a"
-    assert "bfloat16 inputs and result" in out and "the env is pure JAX" in out
+    # the floor at the rollout's batch: seeds x B episodes side by side in a pass (tiny: max(2 + 2 x 2, 2 + 2))
+    assert floors == [6] and row["floor ms/step (batch)"] == "0.500 (6)"
+    assert float(row["rollout / floor"]) == pytest.approx(float(row["rollout ms/seq step"]) / 0.5, rel=0.05,
+                                                          abs=0.01)
+    assert "bfloat16 inputs and result" in out
