@@ -502,8 +502,9 @@ def parse_hlo_instruction(line: str) -> HloInstruction | None:
     operands = []
     for part in _split_top(args):
         token = part.split()[-1] if part.split() else ""
-        if token.startswith("%"):
-            operands.append(token[1:])
+        # a name, printed with its % or without (not a literal: constant(false), parameter(0))
+        if re.fullmatch(r"%?[A-Za-z_][\w.\-]*", token) and token not in ("true", "false"):
+            operands.append(token.lstrip("%"))
     return HloInstruction(name, shape, m.group(1), operands, args, rest[close + 1:], root)
 
 

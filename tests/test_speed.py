@@ -420,3 +420,19 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     assert float(row["rollout / floor"]) == pytest.approx(float(row["rollout ms/seq step"]) / 0.5, rel=0.05,
                                                           abs=0.01)
     assert "bfloat16 inputs and result" in out
+
+
+def test_hlo_instruction_parse_forms():
+    """Operands printed with their shapes or bare, names with or without %; literals are no operands."""
+    inst = speed.parse_hlo_instruction(
+        '%custom-call.1.0 = (f32[1000,1000]{1,0}, s8[4194304]{0}) custom-call(f32[1000,1000]{1,0} %Arg_0.1.0, '
+        'f32[1000,1000]{1,0} %Arg_1.2.0), custom_call_target="__cublas$gemm", metadata={op_name="jit(f)/dot"}')
+    assert (inst.name, inst.opcode, inst.operands) == ("custom-call.1.0", "custom-call", ["Arg_0.1.0", "Arg_1.2.0"])
+    assert speed.shape_bytes(inst.shape) == 4e6 + 4194304
+    shapes = {"Arg_0.1.0": "f32[1000,1000]{1,0}", "Arg_1.2.0": "f32[1000,1000]{1,0}"}
+    assert speed.HloBytes(HAND_HLO).instruction_bytes(inst, shapes) == 3 * 4e6  # the workspace is no traffic
+    bare = speed.parse_hlo_instruction("ROOT d = f32[10]{0} add(p0, p1)")
+    assert bare.root and bare.operands == ["p0", "p1"]
+    assert speed.parse_hlo_instruction("%c = s32[] constant(0)").operands == []
+    assert speed.parse_hlo_instruction("%c = pred[] constant(false)").operands == []
+    assert speed.parse_hlo_instruction("%p = f32[2]{0} parameter(1)").args == "1"
