@@ -407,7 +407,7 @@ _ARRAY_SHAPE = re.compile(r"\b([a-z][a-z0-9]*)\[([^\]]*)\]")
 # instructions that move no data of their own: views, tuples, constants and the loop's carry
 NO_TRAFFIC = frozenset({"parameter", "tuple", "get-tuple-element", "constant", "bitcast", "after-all",
                         "add-dependency", "opt-barrier", "partition-id", "replica-id", "domain"})
-_SLICING = ("gather", "dynamic-slice")  # read only what they return of operand 0
+_SLICING = ("gather", "dynamic-slice", "slice")  # read only what they return of operand 0
 _IN_PLACE = ("dynamic-update-slice", "scatter")  # write only their update into operand 0
 
 
@@ -555,17 +555,22 @@ class HloBytes:
     while loop's body and condition times its known trip count (once, and `unknown_trips` counts it, where
     XLA does not know it), the largest branch of a conditional, a call's (a GPU command buffer's) computation
     once. Instructions that touch only part of an operand count that part, as XLA's own cost analysis does:
-    a gather or dynamic-slice reads what it returns (not the whole operand: a replay buffer is GBs), a
-    dynamic-update-slice or scatter writes its update in place (the buffer it updates is neither read nor
-    written whole); inside a fusion, a fused parameter read only through such slices counts the slices, and
-    a root dynamic-update-slice on a parameter counts its update. A custom-call's trailing u8/s8 scratch
-    result (cuBLAS's workspace) is not counted.
+    a gather, dynamic-slice or slice reads what it returns (not the whole operand: the replay buffers are
+    about 1 GiB a seed), a dynamic-update-slice or scatter writes its update in place (the buffer it updates
+    is neither read nor written whole); inside a fusion, a fused parameter read only through such slices
+    counts the slices, and a root dynamic-update-slice on a parameter counts its update. A custom-call's
+    trailing u8/s8 scratch result (cuBLAS's workspace) is not counted.
     """
 
     def __init__(self, text: str):
         self.comps, self.entry = parse_hlo_module(text)
-        self.unknown_trips = 0
+        self._unknown: set[str] = set()  # while loops of unknown trip count met so far
         self._memo: dict[str, float] = {}
+
+    @property
+    def unknown_trips(self) -> int:
+        """How many of the while loops counted so far had no known trip count (each counted once a run)."""
+        return len(self._unknown)
 
     # -- one instruction
     def instruction_bytes(self, inst: HloInstruction, shapes: dict[str, str]) -> float:
@@ -576,7 +581,7 @@ class HloBytes:
             return 0.0
         if op.endswith("-start"):  # an async copy (an async computation is counted as called)
             return 0.0 if inst.attr("calls") else 2.0 * sum(sizes)
-        if op in _SLICING:  # read what it returns, and its indices; write its result
+        if op in _SLICING:  # read what it returns (and its indices), write it
             return 2.0 * shape_bytes(inst.shape) + sum(sizes[1:])
         if op == "dynamic-update-slice":  # read the update and the indices, write the update
             return 2.0 * sizes[1] + sum(sizes[2:])
@@ -652,7 +657,7 @@ class HloBytes:
         if op == "while":
             trips = trip_count(inst)
             if trips is None:
-                self.unknown_trips += 1
+                self._unknown.add(inst.name)
             return (trips or 1) * (self.computation_bytes(inst.attr("body")) +
                                    self.computation_bytes(inst.attr("condition")))
         if op == "conditional":
