@@ -35,14 +35,16 @@ def asset_path(xml: str) -> str:
 class SolverOptions:
     """Constraint-solver settings applied on top of the MJCF's <option>.
 
-    A field left as None keeps the MJCF's value. See envs/README.md for how
-    the defaults were chosen (speed against parity with native MuJoCo).
+    A field left as None keeps the MJCF's value (MuJoCo's default where the
+    MJCF sets none), so `SolverOptions()` is the reference physics. Each robot's
+    `default_solver` lowers only what `experiments.physics` showed leaves the
+    task's statistics unchanged (envs/README.md, "Solver options").
     """
 
-    solver: int | None = int(mujoco.mjtSolver.mjSOL_NEWTON)
-    iterations: int | None = 1
-    ls_iterations: int | None = 8
-    eulerdamp: bool | None = False
+    solver: int | None = None
+    iterations: int | None = None
+    ls_iterations: int | None = None
+    eulerdamp: bool | None = None
 
     def apply(self, m: mujoco.MjModel) -> None:
         if self.solver is not None:
@@ -59,12 +61,12 @@ class SolverOptions:
                 m.opt.disableflags |= bit
 
 
-DEFAULT_SOLVER = SolverOptions()
-# brax's MJCF options untouched (Newton, the file's iterations, MuJoCo's default 50 line-search steps).
-XML_SOLVER = SolverOptions(solver=None, iterations=None, ls_iterations=None, eulerdamp=None)
+# The reference physics (SPEC section 5): brax's MJCF options untouched (Newton, the file's iterations,
+# MuJoCo's default 50 line-search steps, tolerances and Euler damping on).
+XML_SOLVER = SolverOptions()
 
 
-def load_mj_model(xml: str, solver: SolverOptions = DEFAULT_SOLVER) -> mujoco.MjModel:
+def load_mj_model(xml: str, solver: SolverOptions = XML_SOLVER) -> mujoco.MjModel:
     m = mujoco.MjModel.from_xml_path(asset_path(xml))
     solver.apply(m)
     return m
@@ -114,9 +116,11 @@ class MjxEnv(MetaEnv):
     qvel_noise_normal: bool = False
     # the robot's root body; its position feeds rewards, observations and plots
     torso: str = "torso"
+    # the robot's solver options when none are given: see envs/README.md, "Solver options"
+    default_solver: SolverOptions = XML_SOLVER
 
-    def __init__(self, solver: SolverOptions = DEFAULT_SOLVER):
-        self.solver = solver
+    def __init__(self, solver: SolverOptions | None = None):
+        self.solver = self.default_solver if solver is None else solver
         self.mj_model = load_mj_model(self.xml, solver)
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self.timestep = float(self.mj_model.opt.timestep)

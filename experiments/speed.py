@@ -192,10 +192,11 @@ def git_commit() -> str:
 
 
 def parse_solver(text: str):
-    from envs.mjx_base import DEFAULT_SOLVER, XML_SOLVER, SolverOptions
+    """None for 'default' (each env its own `default_solver`), else one SolverOptions for every env."""
+    from envs.mjx_base import XML_SOLVER, SolverOptions
 
     if text == "default":
-        return DEFAULT_SOLVER
+        return None
     if text == "xml":
         return XML_SOLVER
     try:
@@ -204,6 +205,15 @@ def parse_solver(text: str):
     except ValueError:
         allowed = "default, xml or ITER,LS_ITER,EULERDAMP(0|1)"
         raise ValueError(f"--solver: expected {allowed}; got {text!r}") from None
+
+
+def solver_text(env) -> str:
+    """The options an env runs on, as the MJCF resolves them: (iterations, line search, Euler damping)."""
+    import mujoco
+
+    o = env.mj_model.opt
+    damp = "on" if not o.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP) else "off"
+    return f"({o.iterations} it, {o.ls_iterations} ls, Euler damping {damp})"
 
 
 def run_envs(args) -> int:
@@ -231,7 +241,7 @@ def run_envs(args) -> int:
     envs = {}
     for name in names:
         env = make_env(name)
-        envs[name] = env if solver == env.solver else type(env)(solver=solver)
+        envs[name] = env if solver is None or solver == env.solver else type(env)(solver=solver)
     for batch in batches:
         for name in names:
             env = envs[name]
@@ -269,7 +279,8 @@ def run_envs(args) -> int:
         f"- versions: {versions()}",
         f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
         f" ours, floor and brax sampled in turn, best of {repeats} each",
-        f"- git commit: {git_commit()}; solver: {solver}",
+        f"- git commit: {git_commit()}; solver: {'each env its default' if solver is None else solver}",
+        "- solver options: " + "; ".join(f"{n} {solver_text(e)}" for n, e in envs.items()),
         f"- our frames per control step: {frames}",
     ]
     _report(f"envs: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
@@ -852,7 +863,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument(
         "--solver",
         default="default",
-        help="our solver options: default, xml (brax's MJCF) or ITER,LS_ITER,EULERDAMP",
+        help="our solver options: default (each env's own), xml (the reference: brax's MJCF options) or "
+        "ITER,LS_ITER,EULERDAMP (one set for every env)",
     )
     p.add_argument("--no-floor", action="store_true", help="skip the raw mjx.step floor")
     p.add_argument("--no-brax", action="store_true", help="skip brax's MJX environments")
