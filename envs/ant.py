@@ -17,7 +17,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from envs.mjx_base import MjxEnv, fixed_task_banks
+from envs.mjx_base import MjxEnv, SolverOptions, fixed_task_banks
 
 
 @struct.dataclass
@@ -40,6 +40,9 @@ class AntDir(MjxEnv):
     healthy_z = (0.2, 1.0)
     survive_reward = 1.0
     ctrl_cost = 0.5
+    # the MJCF's 4 iterations: with 2 the ant falls in half the steps (envs/README.md, "Solver options");
+    # 8 line-search steps gave the same episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def _init_qpos(self, m):
         return np.asarray(m.numeric("init_qpos").data, dtype=np.float64).copy()

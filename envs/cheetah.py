@@ -11,7 +11,7 @@ import jax
 import jax.numpy as jnp
 from flax import struct
 
-from envs.mjx_base import PlanarMjxEnv, fixed_task_banks
+from envs.mjx_base import PlanarMjxEnv, SolverOptions, fixed_task_banks
 
 
 @struct.dataclass
@@ -34,6 +34,9 @@ class Cheetah(PlanarMjxEnv):
     action_size = 6
     episode_length = 200
     ctrl_cost = 0.05
+    # the MJCF's 4 iterations: 2 already moved the velocity distribution outside the reference's spread
+    # (envs/README.md, "Solver options"); 8 line-search steps gave the same episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def _obs(self, data, task):
         return jnp.concatenate([data.qpos[1:], data.qvel, data.xpos[self.torso_id]])

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 from flax import struct
 from mujoco import mjx
 
-from envs.mjx_base import MjxEnv, data_field, replace_data_field
+from envs.mjx_base import MjxEnv, SolverOptions, data_field, replace_data_field
 
 
 @struct.dataclass
@@ -48,6 +48,9 @@ class HumanoidDir(MjxEnv):
     ctrl_cost = 0.1
     impact_cost = 5e-7
     max_impact_cost = 10.0
+    # 4 of the MJCF's 8 iterations: 2 moved the return and velocity outside the reference's spread
+    # (envs/README.md, "Solver options"); 8 line-search steps gave the same episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def sample_tasks(self, key, n):
         return AngleTask(angle=jax.random.uniform(key, (n,), minval=0.0, maxval=2.0 * jnp.pi))

@@ -121,7 +121,7 @@ class MjxEnv(MetaEnv):
 
     def __init__(self, solver: SolverOptions | None = None):
         self.solver = self.default_solver if solver is None else solver
-        self.mj_model = load_mj_model(self.xml, solver)
+        self.mj_model = load_mj_model(self.xml, self.solver)
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self.timestep = float(self.mj_model.opt.timestep)
         self.dt = self.timestep * self.n_frames

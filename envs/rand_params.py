@@ -31,7 +31,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from envs.mjx_base import PlanarMjxEnv
+from envs.mjx_base import PlanarMjxEnv, SolverOptions
 
 # field -> base of the log-uniform scale, base ** U(-3, 3) per element
 SCALED_FIELDS = {"body_mass": 1.5, "body_inertia": 1.5, "dof_damping": 1.3, "geom_friction": 1.5}
@@ -140,6 +140,9 @@ class HopperRandParams(RandParams):
     xml = "hopper.xml"
     obs_size = 11
     action_size = 3
+    # 1 of the MJCF's 4 iterations stays inside the reference's spread (envs/README.md, "Solver options");
+    # 8 line-search steps gave the same episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=1, ls_iterations=8)
 
     def healthy(self, data):
         state = jnp.concatenate([data.qpos, data.qvel])
@@ -158,6 +161,9 @@ class WalkerRandParams(RandParams):
     xml = "walker2d.xml"
     obs_size = 17
     action_size = 6
+    # 2 of the MJCF's 4 iterations: with 1 some episodes blow up (envs/README.md, "Solver options");
+    # 8 line-search steps gave the same episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=2, ls_iterations=8)
 
     def healthy(self, data):
         z = self.height(data)
