@@ -264,6 +264,43 @@ def test_sizes_dt_and_flags(name):
     assert env.mj_model.opt.integrator == mujoco.mjtIntegrator.mjINT_EULER
 
 
+# SPEC section 5: each robot's default is the reference physics (the MJCF's <option>, Euler damping on)
+# with fewer solver iterations and line-search steps, the fewest that `experiments.physics` found inside
+# the reference's own spread (envs/README.md, "Solver options"): (iterations, ls_iterations)
+CHOSEN_SOLVER = {
+    "cheetah-vel": (4, 8),
+    "ant-dir": (4, 8),
+    "humanoid-dir": (4, 8),
+    "hopper-rand-params": (1, 8),
+    "walker-rand-params": (2, 8),
+}
+
+
+@pytest.mark.parametrize("name", ROBOT_ENVS)
+def test_default_solver_lowers_only_iterations(name):
+    from envs.mjx_base import XML_SOLVER, load_mj_model
+
+    opt, ref = make_env(name).mj_model.opt, load_mj_model(make_env(name).xml, XML_SOLVER).opt
+    assert not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP, "Euler damping must stay on"
+    assert opt.solver == ref.solver == mujoco.mjtSolver.mjSOL_NEWTON
+    assert (opt.iterations, opt.ls_iterations) == CHOSEN_SOLVER[name]
+    assert opt.iterations <= ref.iterations and opt.ls_iterations <= ref.ls_iterations
+    lowered = {"iterations", "ls_iterations"}
+    fields = [f for f in dir(ref) if not f.startswith("_") and not callable(getattr(ref, f))]
+    assert len(fields) > 20, fields  # MjOption's fields were found: the loop below checks something
+    for f in set(fields) - lowered:
+        np.testing.assert_array_equal(getattr(opt, f), getattr(ref, f), err_msg=f)
+
+
+def test_tasks_share_their_robots_solver():
+    """cheetah-dir and cheetah-vel-sparse run on cheetah-vel's physics."""
+    ref = make_env("cheetah-vel").mj_model.opt
+    for name in ("cheetah-dir", "cheetah-vel-sparse"):
+        opt = make_env(name).mj_model.opt
+        assert (opt.iterations, opt.ls_iterations, opt.disableflags) == (ref.iterations, ref.ls_iterations,
+                                                                          ref.disableflags)
+
+
 def test_task_ranges():
     key = jax.random.PRNGKey(0)
     v = np.asarray(make_env("cheetah-vel").sample_tasks(key, 500).velocity)
