@@ -445,7 +445,7 @@ def robot_rows(robot, settings, n, seed, mjx_settings, log):
             out[name] = episode_stats(env, r, d, forward_velocity(env, snaps), warnings)
         return out
 
-    results, ref = [], None
+    results, ref, mjx_ref = [], None, None
     for engine, group in (("native", settings), ("mjx", mjx_settings)):
         for text in group:
             label, opts, perturbed = parse_setting(text)
@@ -460,12 +460,18 @@ def robot_rows(robot, settings, n, seed, mjx_settings, log):
             if engine == "native" and label == "ref":
                 ref = stats
             its, ls, damp = resolved(type(lead), opts)
+            # every row against the native reference; MJX rows also against MJX's own reference when it ran
+            # first in --mjx: float32 and MJX's engine differ from native float64 by themselves
+            baselines = [(engine, ref)] + ([("mjx vs mjx ref", mjx_ref)] if engine == "mjx" and mjx_ref else [])
             for name in names:
-                row = dict(robot=robot, env=name, engine=engine, setting=label, iterations=its, ls_iterations=ls,
-                           eulerdamp=damp, perturbed=perturbed is not None, episodes=n, wall_s=round(wall, 2),
-                           **compare(stats[name], ref[name]))
-                results.append(row)
-                log(row)
+                for kind, base in baselines:
+                    row = dict(robot=robot, env=name, engine=kind, setting=label, iterations=its,
+                               ls_iterations=ls, eulerdamp=damp, perturbed=perturbed is not None, episodes=n,
+                               wall_s=round(wall, 2), **compare(stats[name], base[name]))
+                    results.append(row)
+                    log(row)
+            if engine == "mjx" and label == "ref":
+                mjx_ref = stats
     return results
 
 
