@@ -161,9 +161,10 @@ class WalkerRandParams(RandParams):
     xml = "walker2d.xml"
     obs_size = 17
     action_size = 6
-    # 2 of the MJCF's 4 iterations: with 1 some episodes blow up (envs/README.md, "Solver options");
-    # 8 line-search steps gave the same episodes as MuJoCo's 50
-    default_solver = SolverOptions(iterations=2, ls_iterations=8)
+    # the MJCF's 4 iterations: with 1 some episodes blow up, and with 2 MJX's episodes run on to H steps
+    # leave the reference's spread (envs/README.md, "Solver options"); 8 line-search steps gave the same
+    # episodes as MuJoCo's 50
+    default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def healthy(self, data):
         z = self.height(data)

@@ -272,7 +272,7 @@ CHOSEN_SOLVER = {
     "ant-dir": (4, 8),
     "humanoid-dir": (4, 8),
     "hopper-rand-params": (1, 8),
-    "walker-rand-params": (2, 8),
+    "walker-rand-params": (4, 8),
 }
 
 
