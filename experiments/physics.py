@@ -575,6 +575,88 @@ def yardstick(rows) -> str:
     return "\n".join(lines)
 
 
+def parity_rows(robot, settings, seeds: int, steps: int, log):
+    """Max |qpos, qvel| of MJX (x64) against native MuJoCo on the same options, per setting and start:
+    `steps` control steps of uniform random actions from the env's reset noise (rand-params: one sampled task)."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.base import take_task
+    from envs.registry import env_class
+
+    cls = env_class(ROBOTS[robot][0])
+    rows = []
+    for text in settings:
+        label, opts, _ = parse_setting(text)
+        env = cls(solver=opts)
+        key = jax.random.PRNGKey(3)
+        task = take_task(task_sample(env, 2, 3), 1)
+        starts = [env.init_state(jax.random.fold_in(key, 100 + i)) for i in range(seeds)]
+        qpos = np.stack([np.asarray(q, np.float64) for q, _ in starts])
+        qvel = np.stack([np.asarray(v, np.float64) for _, v in starts])
+        actions = np.random.default_rng(0).uniform(-1, 1, (seeds, steps, env.action_size))
+
+        def episode(q, v, acts):
+            s0 = env.reset_to(q, v, task)
+            _, traj = jax.lax.scan(lambda s, a: (env.step(s, a, task),) * 2, s0, acts)
+            return traj.physics.qpos, traj.physics.qvel
+
+        mq, mv = jax.jit(jax.vmap(episode))(jnp.asarray(qpos), jnp.asarray(qvel), jnp.asarray(actions))
+        batch = NativeBatch(env, [env.task_mj_model(task)] * seeds, qpos, qvel, steps)
+        for t in range(steps):
+            batch.step(actions[:, t])
+        err = np.maximum(np.abs(np.asarray(mq) - batch.out["qpos"][:, 1:]).max((1, 2)),
+                         np.abs(np.asarray(mv) - batch.out["qvel"][:, 1:]).max((1, 2)))
+        its, ls, damp = resolved(cls, opts)
+        row = dict(robot=robot, env=cls.name, setting=label, iterations=its, ls_iterations=ls, eulerdamp=damp,
+                   steps=steps, dtype=str(mq.dtype), max_abs_err=[float(e) for e in err],
+                   native_unstable=[int(w) for w in batch.warnings()])
+        rows.append(row)
+        log(row)
+    return rows
+
+
+def summary_table(stat_rows, cost_rows, skip_settings=()) -> str:
+    """The README's table: per robot, env and setting, the statistics and pass/fail of both checks, with the
+    setting's cost (matched on iterations, line search and Euler damping); the perturbed reference's draws
+    folded into one row (their range); settings in `skip_settings` left out."""
+    cost = {(r["robot"], r["iterations"], r["ls_iterations"], r["eulerdamp"]): r["ms_per_step"] for r in cost_rows}
+    head = ("| robot | env | engine | option set (it, ls) | return ± s.e. | Δ / s.e. | KS p | H steps: Δ / s.e. "
+            "| H steps: KS p | pass | ms / step |")
+    lines = [head, "|" + "---|" * 11]
+    seen = set()
+    for r in stat_rows:
+        key = (r["robot"], r["env"], r["engine"], r["setting"].split("#")[0])
+        if key in seen or r["setting"] in skip_settings:
+            continue
+        seen.add(key)
+        if r["perturbed"]:
+            draws = [d for d in stat_rows if d["perturbed"] and (d["robot"], d["env"], d["engine"]) == key[:3]]
+
+            def span(k, fmt):
+                lo, hi = min(d[k] for d in draws), max(d[k] for d in draws)
+                return f"{lo:{fmt}} to {hi:{fmt}}"
+
+            fails = len(draws) - sum(d["passed"] and d["full_passed"] for d in draws)
+            lines.append(
+                f"| {r['robot']} | {r['env']} | {r['engine']} | ref + 1e-7 ({len(draws)} draws) "
+                f"| {span('mean_return', '.2f')} | {span('diff_in_ref_se', '+.2f')} | {span('ks_p', '.2g')} "
+                f"| {span('full_diff_in_ref_se', '+.2f')} | {span('full_ks_p', '.2g')} "
+                f"| {fails} of {len(draws)} fail | |"
+            )
+            continue
+        damp = "" if r["eulerdamp"] else ", Euler damping off"
+        ms = cost.get((r["robot"], r["iterations"], r["ls_iterations"], r["eulerdamp"]))
+        ok = r["passed"] and r["full_passed"]
+        lines.append(
+            f"| {r['robot']} | {r['env']} | {r['engine']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}{damp}) "
+            f"| {r['mean_return']:.2f} ± {r['se']:.2f} | {r['diff_in_ref_se']:+.2f} | {r['ks_p']:.2g} "
+            f"| {r['full_diff_in_ref_se']:+.2f} | {r['full_ks_p']:.2g} | {'pass' if ok else '**fail**'} "
+            f"| {'' if ms is None else f'{ms:.2f}'} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--robots", default=",".join(ROBOTS), help=f"comma-separated, of {', '.join(ROBOTS)}")
@@ -593,7 +675,22 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=20, help="--cost: control steps per timed scan")
     p.add_argument("--repeats", type=int, default=5, help="--cost: interleaved samples, best kept")
     p.add_argument("--out", default="", help="JSON file for every row (with the command and date)")
+    p.add_argument("--parity", action="store_true",
+                   help="instead of statistics: MJX (x64) against native MuJoCo on the same options, per setting")
+    p.add_argument("--parity-seeds", type=int, default=6, help="--parity: starts per setting")
+    p.add_argument("--parity-steps", type=int, default=20, help="--parity: control steps")
+    p.add_argument("--table", nargs="+", metavar="JSON",
+                   help="instead of running: print the summary table of these --out files (statistics and --cost); "
+                   "--settings then names settings to leave out")
     args = p.parse_args(argv)
+    if args.table:
+        stats, costs = [], []
+        for path in args.table:
+            with open(path) as f:
+                rows = json.load(f)["rows"]
+            (costs if rows and "ms_per_step" in rows[0] else stats).extend(rows)
+        print(summary_table(stats, costs, [t for t in args.settings.split(";") if t]))
+        return 0
 
     from envs.registry import env_class
 
@@ -612,6 +709,24 @@ def main(argv=None) -> int:
         print(json.dumps({k: v for k, v in row.items() if k not in ("returns",)}), flush=True)
 
     rows = []
+    if args.parity:
+        import jax
+
+        jax.config.update("jax_enable_x64", True)  # parity to round-off: float64 in both engines
+        for robot in robots:
+            rows += parity_rows(robot, args.settings.split(";"), args.parity_seeds, args.parity_steps, log)
+        print("| robot | setting (it, ls) | max abs qpos, qvel error per start | native instability warnings |")
+        print("|---|---|---|---|")
+        for r in rows:
+            errs = ", ".join(f"{e:.1e}" for e in r["max_abs_err"])
+            print(f"| {r['robot']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}) | {errs} "
+                  f"| {sum(r['native_unstable'])} |")
+        if args.out:
+            with open(args.out, "w") as f:
+                json.dump(dict(command="python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None
+                                                                                  else argv),
+                               date=datetime.date.today().isoformat(), rows=rows), f, indent=1)
+        return 0
     if args.cost:
         from experiments.speed import git_commit, machine, versions
 
