@@ -41,7 +41,7 @@ class AntDir(MjxEnv):
     survive_reward = 1.0
     ctrl_cost = 0.5
     # the MJCF's 4 iterations: with 2 the ant falls in half the steps (envs/README.md, "Solver options");
-    # 8 line-search steps gave the same episodes as MuJoCo's 50
+    # 8 line-search steps gave the same episodes as MuJoCo's 50; 4 moved the return out of the spread
     default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def _init_qpos(self, m):

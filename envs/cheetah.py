@@ -35,8 +35,9 @@ class Cheetah(PlanarMjxEnv):
     episode_length = 200
     ctrl_cost = 0.05
     # the MJCF's 4 iterations: 2 already moved the velocity distribution outside the reference's spread
-    # (envs/README.md, "Solver options"); 8 line-search steps gave the same episodes as MuJoCo's 50
-    default_solver = SolverOptions(iterations=4, ls_iterations=8)
+    # (envs/README.md, "Solver options"); 4 line-search steps stayed inside it and, unlike the other
+    # robots, kept MJX equal to native MuJoCo (at 2 iterations they did not)
+    default_solver = SolverOptions(iterations=4, ls_iterations=4)
 
     def _obs(self, data, task):
         return jnp.concatenate([data.qpos[1:], data.qvel, data.xpos[self.torso_id]])

@@ -49,7 +49,8 @@ class HumanoidDir(MjxEnv):
     impact_cost = 5e-7
     max_impact_cost = 10.0
     # 4 of the MJCF's 8 iterations: 2 moved the return and velocity outside the reference's spread
-    # (envs/README.md, "Solver options"); 8 line-search steps gave the same episodes as MuJoCo's 50
+    # (envs/README.md, "Solver options"); 8 line-search steps gave the same episodes as MuJoCo's 50,
+    # 4 parted MJX from native MuJoCo (5.8e-5 in 1 of 6 starts)
     default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def sample_tasks(self, key, n):

@@ -141,7 +141,7 @@ class HopperRandParams(RandParams):
     obs_size = 11
     action_size = 3
     # 1 of the MJCF's 4 iterations stays inside the reference's spread (envs/README.md, "Solver options");
-    # 8 line-search steps gave the same episodes as MuJoCo's 50
+    # 8 line-search steps gave the same episodes as MuJoCo's 50, 4 parted MJX from native MuJoCo
     default_solver = SolverOptions(iterations=1, ls_iterations=8)
 
     def healthy(self, data):
@@ -163,7 +163,7 @@ class WalkerRandParams(RandParams):
     action_size = 6
     # the MJCF's 4 iterations: with 1 some episodes blow up, and with 2 MJX's episodes run on to H steps
     # leave the reference's spread (envs/README.md, "Solver options"); 8 line-search steps gave the same
-    # episodes as MuJoCo's 50
+    # episodes as MuJoCo's 50, 4 parted MJX from native MuJoCo
     default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def healthy(self, data):

@@ -268,7 +268,7 @@ def test_sizes_dt_and_flags(name):
 # with fewer solver iterations and line-search steps, the fewest that `experiments.physics` found inside
 # the reference's own spread (envs/README.md, "Solver options"): (iterations, ls_iterations)
 CHOSEN_SOLVER = {
-    "cheetah-vel": (4, 8),
+    "cheetah-vel": (4, 4),
     "ant-dir": (4, 8),
     "humanoid-dir": (4, 8),
     "hopper-rand-params": (1, 8),
