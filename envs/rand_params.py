@@ -31,7 +31,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
-from envs.mjx_base import PlanarMjxEnv
+from envs.mjx_base import PlanarMjxEnv, SolverOptions
 
 # field -> base of the log-uniform scale, base ** U(-3, 3) per element
 SCALED_FIELDS = {"body_mass": 1.5, "body_inertia": 1.5, "dof_damping": 1.3, "geom_friction": 1.5}
@@ -152,6 +152,9 @@ class HopperRandParams(RandParams):
     xml = "hopper.xml"
     obs_size = 11
     action_size = 3
+    # 1 of the MJCF's 4 iterations stays inside the reference's spread (envs/README.md, "Solver options");
+    # 8 line-search steps gave the same episodes as MuJoCo's 50, 4 parted MJX from native MuJoCo
+    default_solver = SolverOptions(iterations=1, ls_iterations=8)
 
     def healthy(self, data):
         state = jnp.concatenate([data.qpos, data.qvel])
@@ -170,6 +173,10 @@ class WalkerRandParams(RandParams):
     xml = "walker2d.xml"
     obs_size = 17
     action_size = 6
+    # the MJCF's 4 iterations: with 1 some episodes blow up, and with 2 MJX's episodes run on to H steps
+    # leave the reference's spread (envs/README.md, "Solver options"); 8 line-search steps gave the same
+    # episodes as MuJoCo's 50, 4 parted MJX from native MuJoCo
+    default_solver = SolverOptions(iterations=4, ls_iterations=8)
 
     def healthy(self, data):
         z = self.height(data)
