@@ -1,4 +1,4 @@
-"""Train GLOBEX or PEARL on a meta-task environment.
+"""Train GLOBEX, PEARL, MetaCURE or GLOBEX-MetaCURE on a meta-task environment.
 
     python -m experiments.train --env point-robot --algo globex --seeds 0 --out runs/NAME
         [--preset paper|cpu|tiny] [--epochs N] [--set field=value ...] [--sweep field=v1,v2 ...]

@@ -14,7 +14,12 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
-ALGOS = ("globex", "pearl")
+ALGOS = ("globex", "pearl", "metacure", "globex-metacure")
+# The MetaCURE family (SPEC_METACURE.md): an exploration policy pi_e beside the exploitation policy, one trainer
+# (globex_jax/algos/metacure) with MetaCURE's sequence encoder or GLOBEX's global-local pair.
+METACURE_ALGOS = ("metacure", "globex-metacure")
+ENCODERS = ("snail", "lstm")
+ORACLES = ("per_task", "one_hot")
 PRESETS = ("paper", "cpu", "tiny")
 LOCAL_PRIORS = ("previous", "normal")
 LOCAL_INITS = ("encoder_zero", "normal")
@@ -36,6 +41,12 @@ TRACED_FIELDS = (
     "lr_v",
     "lr_policy",
     "lr_mi",
+    # the MetaCURE family's (SPEC_METACURE section 10)
+    "kl_lambda",
+    "intrinsic_weight",
+    "lr_decoder",
+    "lr_oracle",
+    "lr_policy_e",
 )
 
 SIZE_FIELDS = (
@@ -56,7 +67,14 @@ SIZE_FIELDS = (
     "checkpoint_every",
     "max_to_keep",
     "club_hidden",
+    "explore_meta_episodes",
+    "explore_init_meta_episodes",
+    "belief_every",
+    "belief_every_eval",
 )
+# Size fields that may be 0 for the MetaCURE family, whose configs collect no initial pi steps (MetaWorld) or no
+# posterior_steps beside extra_rl_steps (cheetah-vel-sparse); extra_rl_steps may be 0 for every algorithm.
+METACURE_MAY_BE_ZERO = ("initial_steps", "posterior_steps")
 
 
 class ConfigError(ValueError):
@@ -120,6 +138,21 @@ class Config:
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
+    # The MetaCURE family (SPEC_METACURE section 10); see FIELD_DOCS and README "MetaCURE and GLOBEX-MetaCURE"
+    kl_lambda: float = 1e-3
+    intrinsic_weight: float = 0.2
+    lr_decoder: float = 3e-4
+    lr_oracle: float = 3e-4
+    lr_policy_e: float = 3e-4
+    explore_meta_episodes: int = 2
+    explore_init_meta_episodes: int = 3
+    extra_rl_steps: int = 0
+    belief_every: int = 1
+    belief_every_eval: int = 1
+    consider_dynamics: bool = False
+    encoder: str = "snail"
+    oracle: str = "per_task"
+    pair_rl_with_context_rows: bool = True
 
     def replace(self, **kw) -> Config:
         return dataclasses.replace(self, **kw)
@@ -160,9 +193,16 @@ class Hyper:
 
     @classmethod
     def from_config(cls, cfg: Config, overrides: dict[str, float] | None = None) -> Hyper:
-        vals = {k: getattr(cfg, k) for k in TRACED_FIELDS}
-        vals.update(overrides or {})
-        return cls(**{k: jnp.asarray(v, jnp.float32) for k, v in vals.items()})
+        return cls(**traced_values(cls, cfg, overrides))
+
+
+def traced_values(cls, cfg: Config, overrides: dict[str, float] | None = None) -> dict[str, jnp.ndarray]:
+    """The float32 leaves of a traced-hyperparameter class `cls` (its own fields only) from cfg and overrides;
+    an override of a field `cls` lacks is one its algorithm never reads."""
+    names = [f.name for f in dataclasses.fields(cls)]
+    vals = {k: getattr(cfg, k) for k in names}
+    vals.update({k: v for k, v in (overrides or {}).items() if k in vals})
+    return {k: jnp.asarray(v, jnp.float32) for k, v in vals.items()}
 
 
 # ---------------------------------------------------------------------------
@@ -194,10 +234,14 @@ PAPER: dict[str, dict[str, Any]] = {
         prior_steps=400, posterior_steps=600, grad_steps_per_epoch=2000, batch_size=256,
         context_batch=100, meta_batch=16, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.1,
     ),
+    # MetaCURE's task and config (SPEC_METACURE section 7) for every algorithm: MetaCURE's extra RL posterior
+    # steps (RL buffer only) are the posterior_steps of GLOBEX and PEARL; one exploration episode at test. The
+    # GLOBEX weights are cheetah-vel's (SPEC_METACURE section 8).
     "cheetah-vel-sparse": dict(
-        epochs=200, num_train_tasks=100, num_test_tasks=30, initial_steps=2000, tasks_per_epoch=5,
-        prior_steps=400, posterior_steps=600, grad_steps_per_epoch=2000, batch_size=256,
-        context_batch=100, meta_batch=16, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.1,
+        epochs=5000, num_train_tasks=100, num_test_tasks=30, latent_dim=2, initial_steps=256, tasks_per_epoch=5,
+        prior_steps=256, posterior_steps=256, grad_steps_per_epoch=1000, batch_size=64, context_batch=64,
+        meta_batch=16, exploration_episodes=1, reward_scale=10.0, beta_g=0.01, beta_l=0.01, c_trans=1.0,
+        c_mi=0.1,
     ),
     "cheetah-dir": dict(
         epochs=1000, num_train_tasks=2, num_test_tasks=2, initial_steps=2000, tasks_per_epoch=5,
@@ -225,6 +269,24 @@ PAPER: dict[str, dict[str, Any]] = {
         context_batch=100, meta_batch=10, beta_g=0.01, beta_l=0.01, c_trans=0.1, c_mi=0.1,
     ),
 }
+
+# The MetaCURE family's settings over PAPER's (SPEC_METACURE section 7). An env without an entry gets PAPER's
+# schedule with batch_size = context_batch (MetaCURE pairs RL row j with context position j).
+METACURE_PAPER: dict[str, dict[str, Any]] = {
+    "cheetah-vel-sparse": dict(
+        posterior_steps=0, extra_rl_steps=256, explore_meta_episodes=2, explore_init_meta_episodes=3,
+        belief_every=1, belief_every_eval=1, kl_lambda=1e-3, intrinsic_weight=0.2,
+    ),
+}
+# The point robots: PAPER's tasks, schedule and reward scale; MetaCURE's sparse-point-robot config for its own
+# settings (its rows per task, 64 = its context length, and kl_lambda 1e-3), 2 exploration episodes as GLOBEX's.
+_METACURE_POINT = dict(batch_size=64, context_batch=64, explore_meta_episodes=2, explore_init_meta_episodes=2,
+                       kl_lambda=1e-3)
+for _name in ("point-robot", "point-robot-xy", "sparse-point-robot", "point-robot-oracle"):
+    METACURE_PAPER[_name] = dict(_METACURE_POINT)
+# MetaCURE's encoder embeds each token with a C-64-64-64 ReLU MLP before its sequence model; GLOBEX-MetaCURE keeps
+# GLOBEX's encoder widths.
+METACURE_ENCODER_HIDDEN = (64, 64, 64)
 
 # The `cpu` preset keeps the paper's algorithm and loss settings and shrinks only
 # size fields (widths, batches, gradient steps, epochs) so the demo fits a 2-core CPU.
@@ -280,8 +342,13 @@ def make_config(
     if env not in PAPER:
         raise ConfigError(f"env: no preset for environment {env!r}; allowed: {', '.join(sorted(PAPER))}")
     kw: dict[str, Any] = dict(PAPER[env])
+    metacure = algo in METACURE_ALGOS
     if algo == "pearl":
         kw["beta_g"] = 0.1  # PEARL's KL weight (SPEC section 6)
+    if metacure:
+        kw.update(METACURE_PAPER.get(env, dict(batch_size=kw["context_batch"])))
+        if algo == "metacure":
+            kw["encoder_hidden"] = METACURE_ENCODER_HIDDEN
     if preset == "cpu":
         kw.update(CPU_SIZES)
         kw["epochs"] = CPU_EPOCHS.get(env, 5)
@@ -289,11 +356,19 @@ def make_config(
             kw.update(CPU_POINT_SIZES)
         else:  # MuJoCo on a CPU: keep one epoch's collection small
             kw.update(initial_steps=400, prior_steps=200, posterior_steps=200, grad_steps_per_epoch=100)
+        if metacure:
+            kw["batch_size"] = kw["context_batch"]
+            if env not in CPU_EPOCHS:
+                kw.update(posterior_steps=0, extra_rl_steps=200)
     elif preset == "tiny":
         kw.update(TINY_SIZES)
         if env in ("cheetah-dir", "ant-dir"):
             kw.update(num_train_tasks=2, num_test_tasks=2)
-        kw.update(_tiny_steps(episode_length or 20))
+        H = episode_length or 20
+        kw.update(_tiny_steps(H))
+        if metacure:  # two posterior slots (the first from the prior) and one extra slot
+            kw.update(explore_meta_episodes=1, explore_init_meta_episodes=1, posterior_steps=2 * H,
+                      extra_rl_steps=H)
     kw.update(overrides or {})
     known = {f.name for f in dataclasses.fields(Config)}
     unknown = sorted(set(kw) - known)
@@ -340,12 +415,14 @@ def validate(cfg: Config, env: Any) -> None:
 
     if cfg.algo not in ALGOS:
         bad("algo", f"unknown algorithm {cfg.algo!r}; allowed: {', '.join(ALGOS)}")
-    for name in SIZE_FIELDS:
+    metacure = cfg.algo in METACURE_ALGOS
+    for name in SIZE_FIELDS + ("extra_rl_steps",):
         v = getattr(cfg, name)
+        zero_ok = name == "extra_rl_steps" or (metacure and name in METACURE_MAY_BE_ZERO)
         if isinstance(v, bool) or not isinstance(v, int):
-            bad(name, f"expected a positive integer, got {v!r}")
-        if v <= 0:
-            bad(name, f"must be positive, got {v}")
+            bad(name, f"expected a {'non-negative' if zero_ok else 'positive'} integer, got {v!r}")
+        if v < 0 or (v == 0 and not zero_ok):
+            bad(name, f"must be {'>= 0' if zero_ok else 'positive'}, got {v}")
     for name in ("encoder_hidden", "decoder_hidden", "rl_hidden"):
         v = getattr(cfg, name)
         if not isinstance(v, tuple) or not v or any(isinstance(w, bool) or not isinstance(w, int) or w <= 0 for w in v):
@@ -354,10 +431,11 @@ def validate(cfg: Config, env: Any) -> None:
         v = getattr(cfg, name)
         if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
             bad(name, f"expected a finite number, got {v!r}")
-    for name in ("beta_g", "beta_l", "c_trans", "c_mi"):
+    for name in ("beta_g", "beta_l", "c_trans", "c_mi", "kl_lambda", "intrinsic_weight"):
         if getattr(cfg, name) < 0:
             bad(name, f"must be >= 0, got {getattr(cfg, name)}")
-    for name in ("lr_encoder", "lr_q", "lr_v", "lr_policy", "lr_mi", "reward_scale"):
+    for name in ("lr_encoder", "lr_q", "lr_v", "lr_policy", "lr_mi", "lr_decoder", "lr_oracle", "lr_policy_e",
+                 "reward_scale"):
         if getattr(cfg, name) <= 0:
             bad(name, f"must be > 0, got {getattr(cfg, name)}")
     if not 0.0 <= cfg.gamma < 1.0:
@@ -367,11 +445,13 @@ def validate(cfg: Config, env: Any) -> None:
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, mi_negatives=MI_NEGATIVES,
         eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS, compute_dtype=COMPUTE_DTYPES,
+        encoder=ENCODERS, oracle=ORACLES,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
             bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
-    for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding"):
+    for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding",
+                 "consider_dynamics", "pair_rl_with_context_rows"):
         if not isinstance(getattr(cfg, name), bool):
             bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
     if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
@@ -383,6 +463,9 @@ def validate(cfg: Config, env: Any) -> None:
         if cfg.num_train_tasks != n or cfg.num_test_tasks != n:
             bad("num_train_tasks", f"{cfg.env} has exactly {n} tasks (test = train); set num_train_tasks=num_test_tasks={n}")
     H = env.episode_length
+    if metacure:
+        _validate_metacure(cfg, env, bad)
+        return
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
     ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
@@ -404,6 +487,39 @@ def validate(cfg: Config, env: Any) -> None:
 LOSS_NAMES = ("q", "v", "policy", "transition", "kl_g", "kl_l", "mi", "club")
 
 
+def metacure_loss_names(cfg: Config) -> tuple[str, ...]:
+    """The MetaCURE family's loss terms in update order (SPEC_METACURE sections 3 and 10)."""
+    dyn = cfg.consider_dynamics
+    if cfg.algo == "globex-metacure":
+        context = ("club", "q", "transition", "kl_g", "kl_l", "mi")
+    else:
+        context = ("q", "kl")
+    return context + ("v", "policy", "dec_r") + ("dec_s",) * dyn + ("oracle_r",) + ("oracle_s",) * dyn + (
+        "q_e", "v_e", "policy_e")
+
+
+def _validate_metacure(cfg: Config, env: Any, bad) -> None:
+    """The MetaCURE family's own checks (validate's tail for it)."""
+    H = env.episode_length
+    if env.can_terminate:
+        bad("env", f"{cfg.algo} runs environments that never terminate (its meta-episodes have no early end); "
+            f"{cfg.env} can terminate")
+    if cfg.batch_size != cfg.context_batch:
+        bad("batch_size", f"{cfg.algo} pairs RL row j with context position j (SPEC_METACURE section 3), so "
+            f"batch_size must equal context_batch; got {cfg.batch_size} and {cfg.context_batch}")
+    if cfg.eval_belief != "reset":
+        bad("eval_belief", f"{cfg.algo} explores every test task from an empty context; only reset is allowed")
+    E, X, X0 = cfg.exploration_episodes, 2 * cfg.explore_meta_episodes, cfg.explore_init_meta_episodes
+    paths = X0 + cfg.epochs * cfg.tasks_per_epoch * X
+    pi = slots(cfg.prior_steps, H) + slots(cfg.posterior_steps, H) + slots(cfg.extra_rl_steps, H)
+    rl_rows = X0 * E * H + slots(cfg.initial_steps, H) * H + cfg.epochs * cfg.tasks_per_epoch * (X * E + pi) * H
+    if max(rl_rows, paths * E * H) >= 2**31:  # buffer rows are indexed with int32
+        bad("epochs", f"the schedule gives a task's RL buffer up to {rl_rows} rows, more than int32 indices "
+            "reach; shorten it (epochs, tasks_per_epoch, the steps per draw)")
+    if cfg.debug_nan_loss not in metacure_loss_names(cfg):
+        bad("debug_nan_loss", f"got {cfg.debug_nan_loss!r}; allowed: {', '.join(metacure_loss_names(cfg))}")
+
+
 def slots(steps: int, episode_length: int) -> int:
     """Episode slots run side by side to collect `steps` (each exactly H steps long)."""
     return -(-steps // episode_length)
@@ -421,7 +537,7 @@ def use_next_obs(cfg: Config, env: Any) -> bool:
 
 FIELD_DOCS: dict[str, str] = {
     "env": "the meta-task environment (--env)",
-    "algo": "the algorithm (--algo): globex or pearl",
+    "algo": "the algorithm (--algo): globex, pearl, metacure or globex-metacure",
     "latent_dim": "L, the size of z_g and of z_l",
     "batch_size": "RL rows per task per gradient step",
     "context_batch": "context rows per task per gradient step (N of the product of Gaussians), and the rows a "
@@ -471,13 +587,45 @@ FIELD_DOCS: dict[str, str] = {
                      "optimiser states stay float32",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
+    "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",
+    "intrinsic_weight": "MetaCURE family: weight w of the intrinsic reward in pi_e's reward r + w * r_int "
+                        "(intrinsic_reward_weight)",
+    "lr_decoder": "MetaCURE family: Adam learning rate of the belief-conditioned predictors D_r and D_s",
+    "lr_oracle": "MetaCURE family: Adam learning rate of the task-oracle predictors B_r and B_s",
+    "lr_policy_e": "MetaCURE family: Adam learning rate of the exploration policy pi_e",
+    "explore_meta_episodes": "MetaCURE family: pi_e meta-episode pairs per draw (num_trajs); both of a pair run "
+                             "from an empty context, as in MetaCURE's code, so a draw collects twice this many",
+    "explore_init_meta_episodes": "MetaCURE family: pi_e meta-episodes per training task before training "
+                                  "(num_trajs_init)",
+    "extra_rl_steps": "MetaCURE family: pi steps per draw after posterior_steps, z from the posterior, RL buffer "
+                      "only (num_extra_rl_steps_posterior)",
+    "belief_every": "MetaCURE family: pi_e's belief is recomputed every this many steps of a collection "
+                    "meta-episode, and at each episode start (rsample_rate)",
+    "belief_every_eval": "MetaCURE family: the same at meta-test (rsample_rate_eval)",
+    "consider_dynamics": "MetaCURE family: the intrinsic reward also scores next-state prediction (D_s, B_s; "
+                         "MetaWorld's setting)",
+    "encoder": "MetaCURE: its context encoder, snail (the cheetah's) or lstm (MetaWorld's)",
+    "oracle": "MetaCURE family: task-oracle predictors, per_task (one network per training task, the cheetah's) "
+              "or one_hot (one network on a one-hot task id, 64x3, MetaWorld's)",
+    "pair_rl_with_context_rows": "MetaCURE family: true (MetaCURE's code) trains pi_e's critic and scores the "
+                                 "intrinsic reward on random RL rows j with the beliefs at position j of an "
+                                 "unrelated context sequence (b'_j of the sequence without its reset token); "
+                                 "false on the context sequence's own transitions with the beliefs pi_e held "
+                                 "before and after each",
 }
 
 # Fields that an algorithm's program never reads: sweeping one gives identical runs, setting one does nothing.
+_METACURE_ONLY = ("kl_lambda", "intrinsic_weight", "lr_decoder", "lr_oracle", "lr_policy_e",
+                  "explore_meta_episodes", "explore_init_meta_episodes", "extra_rl_steps", "belief_every",
+                  "belief_every_eval", "consider_dynamics", "encoder", "oracle", "pair_rl_with_context_rows")
 UNUSED_BY_ALGO: dict[str, tuple[str, ...]] = {
-    "globex": (),
+    "globex": _METACURE_ONLY,
     "pearl": ("beta_l", "c_trans", "c_mi", "lr_mi", "decoder_hidden", "club_hidden", "local_prior", "local_init",
-              "mi_negatives", "sample_local_embedding"),
+              "mi_negatives", "sample_local_embedding") + _METACURE_ONLY,
+    "metacure": ("beta_g", "beta_l", "c_trans", "c_mi", "lr_mi", "decoder_hidden", "club_hidden", "local_prior",
+                 "local_init", "mi_negatives", "sample_global_embedding", "sample_local_embedding",
+                 "use_next_obs_in_context"),
+    "globex-metacure": ("kl_lambda", "encoder", "sample_global_embedding", "sample_local_embedding"),
 }
 
 LIST_FIELDS_HINT = "see python -m experiments.train --list-fields"

@@ -20,9 +20,10 @@ import numpy as np
 
 from envs.base import MetaEnv
 from envs.registry import make_env
-from globex_jax.config import LOSS_NAMES, TRACED_FIELDS, Config, ConfigError, Hyper, validate
+from globex_jax.algos import algorithm
+from globex_jax.config import TRACED_FIELDS, Config, ConfigError, validate
 from globex_jax.evaluate import summarize
-from globex_jax.trainer import Trainer, TrainState, is_eval_epoch
+from globex_jax.trainer import TrainState, is_eval_epoch
 
 CHAIN_SUFFIX = "_chain"
 # The metrics of the chained evaluation (eval_belief=chain), beside the epoch's own evaluation's.
@@ -165,8 +166,10 @@ class Experiment:
             validate(cfg.replace(**dict(spec.swept)), self.env)
         jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
         self.cfg, self.specs = cfg, specs
-        self.trainer = Trainer(cfg, self.env)
-        self.hyper = _stack([Hyper.from_config(cfg, dict(s.swept)) for s in specs])
+        # The algorithm's own trainer and traced hyperparameters, by name (globex_jax/algos).
+        self.algorithm = algorithm(cfg.algo)
+        self.trainer = self.algorithm.make_trainer(cfg, self.env)
+        self.hyper = _stack([self.algorithm.hyper.from_config(cfg, dict(s.swept)) for s in specs])
         self.trace_count = 0
         self._compiled: Callable | None = None
         self.compile_s = 0.0
@@ -279,7 +282,7 @@ class Experiment:
         names = self.trainer.loss_names()
         for r, spec in enumerate(self.specs):
             steps = {n: int(metrics[f"nonfinite_step/{n}"][r]) for n in names}
-            bad = [(s, LOSS_NAMES.index(n), n) for n, s in steps.items() if s >= 0]
+            bad = [(s, names.index(n), n) for n, s in steps.items() if s >= 0]
             if bad:
                 step, _, name = min(bad)
                 raise NonFiniteError(
@@ -306,6 +309,7 @@ class Experiment:
             )
             if self._chain is not None:
                 row.update({k: float(metrics[k][r]) for k in CHAIN_KEYS})
+            row.update({k: float(metrics[k][r]) for k in self.algorithm.extra_metrics})
             for name in self.trainer.loss_names():
                 row[f"loss/{name}"] = float(metrics[f"loss/{name}"][r])
             row["evictions"] = int(metrics["evictions"][r])
