@@ -63,6 +63,10 @@ class CheetahVelSparse(CheetahVel):
     max_velocity = 3.0
     episode_length = 64
     goal_radius = 0.5
+    # done is never set (SPEC_METACURE section 6.1): the MetaCURE family's meta-episodes, which have no early end,
+    # need the env to say so. (The other cheetahs never terminate either, but keep the flag's default, so that
+    # their GLOBEX and PEARL programs stay as they were.)
+    can_terminate = False
 
     def _reward_and_done(self, data0, data, action, task):
         err = jnp.abs(self.forward_velocity(data0, data) - task.velocity)

@@ -22,10 +22,10 @@ online belief (recomputed on the prefix) is the trained one.
 
 from __future__ import annotations
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
-import flax.linen as nn
 
 from globex_jax.algos.metacure import losses
 from globex_jax.algos.metacure.networks import Trunk

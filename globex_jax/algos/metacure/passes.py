@@ -30,7 +30,7 @@ from flax import struct
 
 from envs.base import num_tasks, take_task
 from globex_jax import replay
-from globex_jax.algos.metacure.rollout import explore_lane_fn, exploit_lane_fn
+from globex_jax.algos.metacure.rollout import exploit_lane_fn, explore_lane_fn
 from globex_jax.config import slots
 
 
@@ -86,11 +86,8 @@ def _cat(trees):
 
 
 def _split(tree, sizes):
-    out, start = [], 0
-    for n in sizes:
-        out.append(jax.tree.map(lambda x: x[start: start + n], tree))
-        start += n
-    return out
+    ends = np.cumsum(sizes)
+    return [jax.tree.map(lambda x, a=int(e - n), b=int(e): x[a:b], tree) for n, e in zip(sizes, ends)]
 
 
 class Rollouts:

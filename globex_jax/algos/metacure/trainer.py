@@ -28,13 +28,22 @@ from globex_jax import losses, replay
 from globex_jax.algos.metacure import losses as mc_losses
 from globex_jax.algos.metacure.context import SequenceContext
 from globex_jax.algos.metacure.networks import MetaCureNetworks
-from globex_jax.algos.metacure.passes import Collected, Rollouts, empty_path_buffer, sample_paths, sizes_for, summarize
+from globex_jax.algos.metacure.passes import (
+    Collected,
+    Rollouts,
+    empty_path_buffer,
+    sample_paths,
+    sizes_for,
+    summarize,
+)
 from globex_jax.config import Config, metacure_loss_names
 from globex_jax.distributions import tanh_gaussian_sample
 from globex_jax.replay import Buffer, Transition
 from globex_jax.trainer import adam_step, is_eval_epoch
 
 _adam = optax.scale_by_adam()
+# Each side's (policy, V, Q1, Q2) parameter names, also its losses' and optimiser groups' names.
+SIDES = {"pi": ("policy", "v", "q1", "q2"), "pi_e": ("policy_e", "v_e", "q1_e", "q2_e")}
 
 
 @struct.dataclass
@@ -122,7 +131,7 @@ class MetaCureTrainer:
     def init(self, key: jax.Array, train_tasks, test_tasks) -> MetaCureState:
         """Networks, optimisers, buffers, the initial collection for every training task, and epoch 0's
         collection (pending, written by epoch 0)."""
-        s, cfg = self.sizes, self.cfg
+        s = self.sizes
         k_model, k_nets, k_initial, k_collect, key = jax.random.split(key, 5)
         params = dict(self.model.init(k_model), **self.nets.init(k_nets))
         n = num_tasks(train_tasks)
@@ -204,9 +213,10 @@ class MetaCureTrainer:
 
     def actor_losses(self, policy_params, v_params, q_params, obs, latent, key, poison_pi, poison_v):
         """L_pi (with MetaCURE's regularisers) and L_V with one reparameterised a ~ pi(. | s, latent) and the
-        (updated) critics; `latent` is stop-gradient. Serves pi ([s, z]) and pi_e ([s, b]) alike.
-        q_params: (Q1, Q2). Returns (L_pi, L_V)."""
+        (updated) critics; the latent (z_j for pi, b_j for pi_e) is stop-gradient here. Serves pi ([s, z]) and
+        pi_e ([s, b]) alike. q_params: (Q1, Q2). Returns (L_pi, L_V)."""
         nets = self.nets
+        latent = jax.lax.stop_gradient(latent)
         s_z = jnp.concatenate([obs, latent], -1)
         mean, log_std = nets.policy.apply(policy_params, s_z)
         a, log_pi = tanh_gaussian_sample(key, mean, log_std)
@@ -216,39 +226,54 @@ class MetaCureTrainer:
         l_v = losses.v_loss(nets.scalar.apply(v_params, s_z), jax.lax.stop_gradient(min_q - log_pi)) + poison_v
         return l_pi, l_v
 
-    def _actor_step(self, params, opt, target, names, obs, latent, key, hyper, lr_policy, poisoned):
-        """V step, Polyak target, policy step (names: policy, v, q1, q2 keys; the Q's already updated)."""
-        pol, v, q1, q2 = names
+    def _actor_step(self, params, opt, target, side: str, obs, latent, key, hyper, poisoned):
+        """V step, Polyak target, policy step of one side, "pi" (policy, v on Q1, Q2) or "pi_e" (policy_e, v_e
+        on Q1_e, Q2_e), at `params` (whose Q's are already updated)."""
+        pol, v, q1, q2 = SIDES[side]
         qs = (params[q1], params[q2])
-        p_name, v_name = ("policy", "v") if pol == "policy" else ("policy_e", "v_e")
+        lr = hyper.lr_policy if side == "pi" else hyper.lr_policy_e
 
         def l_pi(pp):
-            return self.actor_losses(pp, params[v], qs, obs, latent, key, poisoned[p_name], 0.0)[0]
+            return self.actor_losses(pp, params[v], qs, obs, latent, key, poisoned[pol], 0.0)[0]
 
         def l_v(vp):
-            return self.actor_losses(params[pol], vp, qs, obs, latent, key, 0.0, poisoned[v_name])[1]
+            return self.actor_losses(params[pol], vp, qs, obs, latent, key, 0.0, poisoned[v])[1]
 
         lp, g_pi = jax.value_and_grad(l_pi)(params[pol])
         lv, g_v = jax.value_and_grad(l_v)(params[v])
-        v_new, opt[v_name] = adam_step(params[v], g_v, opt[v_name], hyper.lr_v)
+        v_new, opt[v] = adam_step(params[v], g_v, opt[v], hyper.lr_v)
         target = optax.incremental_update(v_new, target, hyper.tau)
-        pol_new, opt[p_name] = adam_step(params[pol], g_pi, opt[p_name], lr_policy)
-        return dict(params, **{v: v_new, pol: pol_new}), opt, target, {p_name: lp, v_name: lv}
+        pol_new, opt[pol] = adam_step(params[pol], g_pi, opt[pol], lr)
+        return dict(params, **{v: v_new, pol: pol_new}), opt, target, {pol: lp, v: lv}
 
     def predictor_input(self, belief, obs, action):
         return jnp.concatenate([belief, obs, action], -1)
 
+    def predictor_losses(self, params, belief, batch: Batch, poisoned: dict) -> dict:
+        """L_Dr (and L_Ds) on the RL rows with stop-gradient beliefs b_j [M, N, belief_size]."""
+        nets, rb = self.nets, batch.rl
+        x = self.predictor_input(jax.lax.stop_gradient(belief), rb.obs, rb.action)
+        out = {"dec_r": mc_losses.mse(nets.dec_r.apply(params["dec_r"], x)[..., 0], rb.reward) + poisoned["dec_r"]}
+        if self.dynamics:
+            out["dec_s"] = mc_losses.mse(nets.dec_s.apply(params["dec_s"], x), rb.next_obs) + poisoned["dec_s"]
+        return out
+
+    def oracle_loss(self, name: str, params_one, tasks, obs, action, target):
+        """MSE of oracle `name` (oracle_r or oracle_s) on rows [..., N]: params_one are one task's network
+        (per_task, tasks a scalar) or the one-hot network (tasks [M])."""
+        net = self.nets.oracle_r if name == "oracle_r" else self.nets.oracle_s
+        pred = self.nets.oracle(net, params_one, tasks, obs, action)
+        return mc_losses.mse(pred[..., 0] if name == "oracle_r" else pred, target)
+
     def _oracle_step(self, params, opt, name, batch, target, hyper, poison):
         """One Adam step of a task oracle on the RL rows: per_task, one step per occurrence of a task in the
         meta-batch on its rows, in order (MetaCURE's per-task optimisers); one_hot, one step on all rows."""
-        nets, rb = self.nets, batch.rl
-        net = nets.oracle_r if name == "oracle_r" else nets.oracle_s
+        rb = batch.rl
 
         def loss(p, tasks, obs, action, y):
-            pred = nets.oracle(net, p, tasks, obs, action)
-            return mc_losses.mse(pred[..., 0] if name == "oracle_r" else pred, y) + poison
+            return self.oracle_loss(name, p, tasks, obs, action, y) + poison
 
-        if not nets.per_task:
+        if not self.nets.per_task:
             value, g = jax.value_and_grad(loss)(params[name], batch.tasks, rb.obs, rb.action, target)
             new, state = adam_step(params[name], g, opt["oracle"][name], hyper.lr_oracle)
             opt["oracle"] = dict(opt["oracle"], **{name: state})
@@ -285,13 +310,29 @@ class MetaCureTrainer:
         MetaCURE's code, section 9.1) or the context sequence's own transitions."""
         return batch.rl if self.cfg.pair_rl_with_context_rows else batch.ctx
 
+    def exploration_target(self, params, target_v_e, belief, post, batch: Batch, hyper):
+        """(rows, r_int, y_e): the exploration rows, their intrinsic reward (the predictors at `params`) and the
+        stop-gradient Q_e target rs (r + w r_int) + (1 - d) gamma Vbar_e(s', b'_j)."""
+        sg = jax.lax.stop_gradient
+        rows = self.exploration_rows(batch)
+        r_int = sg(self.intrinsic(params, batch.tasks, rows, sg(belief)))
+        v_next = self.nets.scalar.apply(target_v_e, jnp.concatenate([rows.next_obs, sg(post)], -1))
+        r_e = rows.reward + hyper.intrinsic_weight * r_int
+        return rows, r_int, sg(hyper.reward_scale * r_e + (1.0 - rows.terminal) * hyper.gamma * v_next)
+
+    def exploration_q_loss(self, params, rows, belief, y_e, poison=0.0):
+        """L_Qe = MSE(Q1_e(s, a, b_j), y_e) + MSE(Q2_e(s, a, b_j), y_e), b_j stop-gradient."""
+        sa = jnp.concatenate([rows.obs, rows.action, jax.lax.stop_gradient(belief)], -1)
+        q1, q2 = (self.nets.scalar.apply(params[k], sa) for k in ("q1_e", "q2_e"))
+        return losses.q_loss(q1, q2, y_e) + poison
+
     def update(self, state: MetaCureState, hyper, key: jax.Array, poison=0.0):
         """One fused training step, in MetaCURE's update order (SPEC_METACURE section 3).
 
         poison: added to the `debug_nan_loss` term (NaN injects a fault for tests; 0 otherwise).
         Returns (state, metrics keyed by loss name, and r_int: the batch's mean intrinsic reward).
         """
-        cfg, nets = self.cfg, self.nets
+        cfg = self.cfg
         sg = jax.lax.stop_gradient
         batch = self.sample_batch(state, key)
         poisoned = {n: (poison if n == cfg.debug_nan_loss else 0.0) for n in metacure_loss_names(cfg)}
@@ -306,25 +347,21 @@ class MetaCureTrainer:
         enc_new, opt["encoder"] = adam_step(groups["encoder"], g_groups["encoder"], opt["encoder"], hyper.lr_encoder)
         q_new, opt["q"] = adam_step(groups["q"], g_groups["q"], opt["q"], hyper.lr_q)
         params = dict(params, **q_new)
-        rb = batch.rl
+        rb, belief = batch.rl, sg(views["belief"])
         # 3-5. V, target V and pi on stop-gradient z_j, with the updated Q.
-        params, opt, target_v, m = self._actor_step(params, opt, state.target_v, ("policy", "v", "q1", "q2"),
-                                                    rb.obs, sg(views["z"]), batch.key_pi, hyper, hyper.lr_policy,
-                                                    poisoned)
+        params, opt, target_v, m = self._actor_step(params, opt, state.target_v, "pi", rb.obs, views["z"],
+                                                    batch.key_pi, hyper, poisoned)
         metrics.update(m)
         # 6. The belief-conditioned predictors on stop-gradient b_j.
-        belief = sg(views["belief"])
-        x = self.predictor_input(belief, rb.obs, rb.action)
         d_keys = ("dec_r", "dec_s") if self.dynamics else ("dec_r",)
+        dec = {k: params[k] for k in d_keys}
 
         def dec_loss(dp):
-            out = {"dec_r": mc_losses.mse(nets.dec_r.apply(dp["dec_r"], x)[..., 0], rb.reward) + poisoned["dec_r"]}
-            if self.dynamics:
-                out["dec_s"] = mc_losses.mse(nets.dec_s.apply(dp["dec_s"], x), rb.next_obs) + poisoned["dec_s"]
-            return sum(out.values()), out
+            t = self.predictor_losses(dp, belief, batch, poisoned)
+            return sum(t.values()), t
 
-        (_, dec_terms), g_dec = jax.value_and_grad(dec_loss, has_aux=True)({k: params[k] for k in d_keys})
-        dec_new, opt["decoder"] = adam_step({k: params[k] for k in d_keys}, g_dec, opt["decoder"], hyper.lr_decoder)
+        (_, dec_terms), g_dec = jax.value_and_grad(dec_loss, has_aux=True)(dec)
+        dec_new, opt["decoder"] = adam_step(dec, g_dec, opt["decoder"], hyper.lr_decoder)
         params = dict(params, **dec_new)
         metrics.update(dec_terms)
         # 7. The task oracles.
@@ -333,30 +370,20 @@ class MetaCureTrainer:
         if self.dynamics:
             params, opt, metrics["oracle_s"] = self._oracle_step(params, opt, "oracle_s", batch, rb.next_obs,
                                                                  hyper, poisoned["oracle_s"])
-        # 8-9. b'_j with the updated encoder (enc_new); the rows pi_e's critics train on.
+        # 8-9. b'_j with the updated encoder.
         params = dict(params, **enc_new)
         post = sg(self.model.post_beliefs(params, batch))
-        rows = self.exploration_rows(batch)
         # 10. The intrinsic reward with the updated predictors; pi_e keeps the extrinsic reward too.
-        r_int = sg(self.intrinsic(params, batch.tasks, rows, belief))
-        r_e = rows.reward + hyper.intrinsic_weight * r_int
+        rows, r_int, y_e = self.exploration_target(params, state.target_v_e, belief, post, batch, hyper)
         # 11. Q_e step.
-        v_next = nets.scalar.apply(state.target_v_e, jnp.concatenate([rows.next_obs, post], -1))
-        y_e = sg(hyper.reward_scale * r_e + (1.0 - rows.terminal) * hyper.gamma * v_next)
-
-        def qe_loss(qp):
-            sa = jnp.concatenate([rows.obs, rows.action, belief], -1)
-            return losses.q_loss(nets.scalar.apply(qp["q1_e"], sa), nets.scalar.apply(qp["q2_e"], sa), y_e) + \
-                poisoned["q_e"]
-
         qe = {k: params[k] for k in ("q1_e", "q2_e")}
-        metrics["q_e"], g_qe = jax.value_and_grad(qe_loss)(qe)
+        metrics["q_e"], g_qe = jax.value_and_grad(
+            lambda qp: self.exploration_q_loss(qp, rows, belief, y_e, poisoned["q_e"]))(qe)
         qe_new, opt["q_e"] = adam_step(qe, g_qe, opt["q_e"], hyper.lr_q)
         params = dict(params, **qe_new)
         # 12-13. V_e, target V_e and pi_e with the updated Q_e, on stop-gradient b_j.
-        params, opt, target_v_e, m = self._actor_step(params, opt, state.target_v_e,
-                                                      ("policy_e", "v_e", "q1_e", "q2_e"), rows.obs, belief,
-                                                      batch.key_pi_e, hyper, hyper.lr_policy_e, poisoned)
+        params, opt, target_v_e, m = self._actor_step(params, opt, state.target_v_e, "pi_e", rows.obs, belief,
+                                                      batch.key_pi_e, hyper, poisoned)
         metrics.update(m)
         metrics["r_int"] = jnp.mean(r_int)
         state = state.replace(params=params, opt=opt, target_v=target_v, target_v_e=target_v_e,
