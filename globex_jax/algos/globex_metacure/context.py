@@ -120,8 +120,8 @@ class GlobalLocalContext:
     def context_posterior(self, params, paths):
         """The global posterior of the first N stored rows (leaves [K, ...])."""
         c = transition_context(jax.tree.map(lambda x: x[: self.N], paths), self.use_next_obs)
-        mu, var = self.enc_g.apply(params["enc_g"], c)
-        return prefix_posteriors(mu, var)[2][-1], prefix_posteriors(mu, var)[3][-1]
+        _, _, mu, var = prefix_posteriors(*self.enc_g.apply(params["enc_g"], c))
+        return mu[-1], var[-1]
 
     # ------------------------------------------------------------------ training
     def noise(self, key, M: int, N: int):
