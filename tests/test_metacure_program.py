@@ -12,7 +12,7 @@ from envs.registry import make_env
 from experiments.train import main
 from globex_jax.config import ConfigError, make_config, validate
 from globex_jax.run import Experiment, make_specs
-from tests.conftest import tiny_config
+from tests.conftest import start_worker, stop_workers, tiny_config, worker_results
 
 ALGOS = ("metacure", "globex-metacure")
 KEYS = {"epoch", "seed", "env_steps", "grad_steps", "wall_s", "adapt_return", "adapt_return_std", "explore_return",
@@ -75,15 +75,18 @@ def test_cli_trains_on_the_point_robot_and_resumes(algo, tmp_path):
 
 def test_cheetah_vel_sparse_trains_one_epoch_with_both():
     """MetaCURE's task (SPEC section 5, H = 64) through both algorithms: one tiny epoch each, one exploration
-    episode as in MetaCURE's config."""
-    env = make_env("cheetah-vel-sparse")
+    episode as in MetaCURE's config, in a worker whose MJX compiles run at a lower LLVM optimisation level."""
+    script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "metacure_worker.py")
+    proc = start_worker(script, ["cheetah-vel-sparse", *ALGOS], "--xla_backend_optimization_level=0")
+    try:
+        results = worker_results(proc, timeout=3600)
+    finally:
+        stop_workers([proc])
     for algo in ALGOS:
-        cfg = make_config("cheetah-vel-sparse", algo, "tiny", dict(epochs=1, exploration_episodes=1,
-                                                                   grad_steps_per_epoch=2), episode_length=64)
-        exp = Experiment(cfg, make_specs([0], {}), env)
-        (row,) = _run(exp, 1)
-        assert row["env_steps"] == _expected_env_steps(cfg, env, 1), algo
-        assert all(math.isfinite(v) for v in row.values() if isinstance(v, float)), algo
+        assert "error" not in results[algo], results[algo].get("error")
+        row = results[algo]["row"]
+        assert row["env_steps"] == results[algo]["expected_env_steps"], algo
+        assert KEYS <= set(row) and all(math.isfinite(v) for v in row.values() if isinstance(v, float)), algo
 
 
 def test_cheetah_vel_sparse_paper_preset_is_metacures_for_every_algorithm():
