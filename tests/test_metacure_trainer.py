@@ -109,27 +109,36 @@ def test_one_update_changes_every_group(mc):
     assert all(bool(jnp.isfinite(v)) for v in metrics.values())
 
 
-def test_per_task_oracle_steps_once_per_occurrence_in_order(mc):
-    """MetaCURE's one optimiser per task's oracle: a task drawn twice takes two Adam steps on its rows, in order;
-    undrawn tasks' networks and Adam states stay as they were."""
-    t, st, h = mc.trainer, mc.state, mc.hyper
-    b = mc.batch.replace(tasks=jnp.array([1, 1]))
-    rb = b.rl
-    new_p, new_o, _ = jax.jit(lambda p, o: t._oracle_step(p, o, "oracle_r", b, rb.reward, h, 0.0))(
-        st.params, st.opt)
-    old_p, old_o = st.params["oracle_r"], st.opt["oracle"]["oracle_r"]
+@pytest.mark.parametrize("tasks", [[1, 1, 0, 1], [2, 0, 1, 0], [0, 1, 2, 3]])
+def test_per_task_oracle_steps_once_per_occurrence_in_order(tasks):
+    """MetaCURE's one optimiser per task's oracle: a task drawn k times takes k Adam steps, one on each of its
+    rows in meta-batch order; undrawn tasks' networks and Adam states stay as they were."""
+    cfg, env = tiny_config(algo="metacure", meta_batch=4, num_train_tasks=5)
+    t = MetaCureTrainer(cfg, env)
+    params = t.nets.init(jax.random.PRNGKey(0))
+    opt = t._init_opt(dict(params, enc=params["v"]))
+    h = MetaCureHyper.from_config(cfg)
+    k = jax.random.split(jax.random.PRNGKey(1), 3)
+    M, N = 4, cfg.batch_size
+    rl = type("Rows", (), dict(obs=jax.random.normal(k[0], (M, N, env.obs_size)),
+                               action=jax.random.normal(k[1], (M, N, env.action_size)),
+                               reward=jax.random.normal(k[2], (M, N))))
+    batch = type("B", (), dict(tasks=jnp.asarray(tasks), rl=rl))
+    new_p, new_o, loss = jax.jit(lambda p, o: t._oracle_step(p, o, "oracle_r", batch, rl.reward, h, 0.0))(
+        params, opt)
     take = lambda tree, i: jax.tree.map(lambda x: x[i], tree)  # noqa: E731
-    p1, o1 = take(old_p, 1), take(old_o, 1)
-    for row in range(2):
-        g = jax.grad(lambda o: t.oracle_loss("oracle_r", o, 1, rb.obs[row], rb.action[row], rb.reward[row]))(p1)
-        p1, o1 = adam_step(p1, g, o1, h.lr_oracle)
-    for a, c in zip(jax.tree.leaves(take(new_p["oracle_r"], 1)), jax.tree.leaves(p1)):
-        np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-7)
-    counts = np.asarray(new_o["oracle"]["oracle_r"].count)
-    np.testing.assert_array_equal(counts - np.asarray(old_o.count), [0, 2, 0])
-    for i in (0, 2):
-        for a, c in zip(jax.tree.leaves(take(new_p["oracle_r"], i)), jax.tree.leaves(take(old_p, i))):
-            np.testing.assert_array_equal(a, c)
+    want_p = [take(params["oracle_r"], i) for i in range(5)]
+    want_o = [take(opt["oracle"]["oracle_r"], i) for i in range(5)]
+    losses = []
+    for row, i in enumerate(tasks):  # MetaCURE's loop: one step per row, in order
+        f = lambda o: t.oracle_loss("oracle_r", o, i, rl.obs[row], rl.action[row], rl.reward[row])  # noqa: E731
+        losses.append(f(want_p[i]))
+        want_p[i], want_o[i] = adam_step(want_p[i], jax.grad(f)(want_p[i]), want_o[i], h.lr_oracle)
+    for i in range(5):
+        for a, c in zip(jax.tree.leaves(take(new_p["oracle_r"], i)), jax.tree.leaves(want_p[i])):
+            np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-7, err_msg=f"task {i}")
+    np.testing.assert_array_equal(new_o["oracle"]["oracle_r"].count, np.bincount(tasks, minlength=5))
+    np.testing.assert_allclose(loss, np.mean(losses), rtol=1e-5)
 
 
 def _constant(params, value):

@@ -107,7 +107,7 @@ class MetaCureTrainer:
 
     # ------------------------------------------------------------------ init
     def groups(self, params: dict) -> dict:
-        """Parameters by optimiser group, each with its learning rate's Hyper field."""
+        """Parameters by optimiser group (one Adam state each)."""
         d = ("dec_r", "dec_s") if self.dynamics else ("dec_r",)
         o = ("oracle_r", "oracle_s") if self.dynamics else ("oracle_r",)
         pick = lambda keys: {k: params[k] for k in keys}  # noqa: E731
@@ -279,19 +279,27 @@ class MetaCureTrainer:
             opt["oracle"] = dict(opt["oracle"], **{name: state})
             return dict(params, **{name: new}), opt, value
 
-        def body(carry, x):
-            p_all, o_all = carry
-            i, obs, action, y = x
-            take = lambda t: jax.tree.map(lambda a: a[i], t)  # noqa: E731
-            value, g = jax.value_and_grad(loss)(take(p_all), i, obs, action, y)
-            p_i, o_i = adam_step(take(p_all), g, take(o_all), hyper.lr_oracle)
-            put = lambda t, u: jax.tree.map(lambda a, b: a.at[i].set(b), t, u)  # noqa: E731
-            return (put(p_all, p_i), put(o_all, o_i)), value
+        # Row m's step follows the steps of its task's earlier rows: in round r every row whose task occurs r
+        # times before it takes its step, one vmapped step over rows of distinct tasks, so the rounds (the largest
+        # multiplicity, usually 1 to 3) give the in-order steps of MetaCURE's per-task loop.
+        tasks = batch.tasks
+        M = tasks.shape[0]
+        rank = jnp.sum((tasks[None, :] == tasks[:, None]) & (jnp.arange(M)[None, :] < jnp.arange(M)[:, None]), 1)
+        n = self.nets.num_tasks
 
-        (p_new, o_new), values = jax.lax.scan(body, (params[name], opt["oracle"][name]),
-                                              (batch.tasks, rb.obs, rb.action, target))
+        def one_round(r, carry):
+            p_all, o_all, total = carry
+            take = lambda t: jax.tree.map(lambda a: a[tasks], t)  # noqa: E731
+            values, g = jax.vmap(jax.value_and_grad(loss))(take(p_all), tasks, rb.obs, rb.action, target)
+            p_new, o_new = jax.vmap(adam_step, in_axes=(0, 0, 0, None))(take(p_all), g, take(o_all), hyper.lr_oracle)
+            idx = jnp.where(rank == r, tasks, n)  # rows of other rounds scatter out of range: dropped
+            put = lambda t, u: jax.tree.map(lambda a, b: a.at[idx].set(b, mode="drop"), t, u)  # noqa: E731
+            return put(p_all, p_new), put(o_all, o_new), total + jnp.sum(jnp.where(rank == r, values, 0.0))
+
+        p_new, o_new, total = jax.lax.fori_loop(0, jnp.max(rank) + 1, one_round,
+                                                (params[name], opt["oracle"][name], jnp.zeros(())))
         opt["oracle"] = dict(opt["oracle"], **{name: o_new})
-        return dict(params, **{name: p_new}), opt, jnp.mean(values)
+        return dict(params, **{name: p_new}), opt, total / M
 
     def intrinsic(self, params, tasks, rows, belief):
         """r_int of rows [M, N] (tasks [M]) under beliefs [M, N, belief_size], with the current predictors."""
