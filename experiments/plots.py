@@ -126,6 +126,8 @@ def fig3_data(run_dir: str, n_tasks: int, adaptations: int = FIG3_ADAPTATIONS) -
     cfg, tr = exp.cfg, exp.trainer
     if not isinstance(exp.env, PointRobot):
         raise ConfigError(f"fig3: {run_dir} is a run on {cfg.env}, not a point robot")
+    if cfg.algo not in ("globex", "pearl"):  # Fig. 3 is GLOBEX against PEARL, drawn with GLOBEX's agent
+        raise ConfigError(f"fig3: {run_dir} is a run of {cfg.algo}; Fig. 3 draws GLOBEX and PEARL runs")
     if n_tasks > cfg.num_test_tasks:
         raise ConfigError(f"tasks: {n_tasks} test tasks asked for, but {run_dir} has {cfg.num_test_tasks}")
     one = jax.tree.map(lambda x: x[0], states)

@@ -64,6 +64,10 @@ def probe(run_dir: str, repeats: int) -> int:
     if not isinstance(env, PointRobot):
         print(f"error: probe: {cfg.env} is not a point robot", file=sys.stderr)
         return 2
+    if cfg.algo not in ("globex", "pearl"):  # the probe asks GLOBEX's agent for its episodes and posteriors
+        print(f"error: probe: {run_dir} is a run of {cfg.algo}; the probe reads GLOBEX and PEARL runs",
+              file=sys.stderr)
+        return 2
     episode = make_episode_fn(tr.agent, deterministic=True, auto_reset=False)
     L = cfg.latent_dim
 
