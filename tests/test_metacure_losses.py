@@ -68,7 +68,7 @@ def test_token_layout_and_belief_positions():
     obs = np.arange(K * O, dtype=np.float32).reshape(K, O)
     rows = Transition(obs=jnp.asarray(obs), action=jnp.arange(K, dtype=jnp.float32)[:, None] + 100,
                       reward=jnp.arange(K, dtype=jnp.float32) + 200, next_obs=jnp.asarray(obs) + 0.5,
-                      terminal=jnp.zeros(K), prev_context=jnp.zeros((K, 0)), is_first=jnp.zeros(K))
+                      terminal=jnp.zeros(K), prev_context=jnp.zeros((K, 1)), is_first=jnp.zeros(K))
     tok = np.asarray(path_tokens(rows, H, 8))
     assert tok.shape == (8, O + A + 1)
     np.testing.assert_array_equal(tok[0], [*obs[0], 0, 0])

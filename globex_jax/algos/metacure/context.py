@@ -116,7 +116,8 @@ class SequenceContext:
         self.O, self.A, self.L, self.H = O, A, L, env.episode_length
         self.C = O + A + 1
         self.N = cfg.context_batch
-        self.belief_size, self.z_size, self.prev_context_size = 2 * L, L, 0
+        # MetaCURE reads no predecessor context; one zero column stands in for it (orbax saves no zero-size array)
+        self.belief_size, self.z_size, self.prev_context_size = 2 * L, L, 1
         self.T_ctx = context_tokens(self.N, self.H)
         self.pos = belief_positions(self.N, self.H)
         self.T_online = cfg.exploration_episodes * (self.H + 1)
@@ -139,7 +140,7 @@ class SequenceContext:
         return self.net.sequence(params["enc"], tokens)
 
     def prev_context(self, obs, action, reward, next_obs):
-        return jnp.zeros((0,))
+        return jnp.zeros((1,))
 
     def reset_token(self, obs):
         return jnp.concatenate([obs, jnp.zeros((self.A + 1,))])
