@@ -266,8 +266,13 @@ def decide(group: Group, run_dir: str, seeds: list[int]) -> Step:
     record = _read_json(os.path.join(run_dir, "config.json"))
     if not isinstance(record, dict) or "config" not in record:
         raise SuiteError(f"group {group.name}: {run_dir} exists but has no readable config.json; move it away")
+    from globex_jax.config import UNUSED_BY_ALGO
+
+    unread = set(UNUSED_BY_ALGO.get(group.config.get("algo"), ()))
     for field in sorted(set(record["config"]) | set(group.config)):
         there, here = record["config"].get(field), group.config.get(field)
+        if field not in record["config"] and field in unread:
+            continue  # a field added after the run was made, which this algorithm never reads
         if there != here:
             raise SuiteError(f"{field}: {run_dir} was made with {field}={there!r} but group {group.name} of the "
                              f"suite has {here!r}; move the directory away or make the suite match it")

@@ -179,3 +179,21 @@ def test_a_directory_made_by_another_config_is_refused(tmp_path, capsys):
     (d / "config.json").write_text(json.dumps(record))
     assert benchmark.main([suite, "--dry-run"]) == 2
     assert capsys.readouterr().err.startswith(f"error: seeds: {d} holds the runs")
+
+
+def test_a_field_added_after_the_run_counts_only_where_the_algorithm_reads_it(tmp_path, capsys):
+    """A directory made before a field existed: a field that pearl never reads (local_encoder) is not held against
+    it; one it reads (eval_belief) still is."""
+    suite = tiny_suite(tmp_path)
+    d = tmp_path / "runs" / "pr-pearl"
+    os.makedirs(d)
+    config = dict(benchmark.load_suite(suite).groups[0].config)
+    del config["local_encoder"]
+    record = {"config": config, "runs": [{"seed": 0}, {"seed": 1}]}
+    (d / "config.json").write_text(json.dumps(record))
+    assert benchmark.main([suite, "--dry-run"]) == 0
+    assert capsys.readouterr().out.startswith(f"pr-pearl: restart {d}")
+    del config["eval_belief"]
+    (d / "config.json").write_text(json.dumps(record))
+    assert benchmark.main([suite, "--dry-run"]) == 2
+    assert capsys.readouterr().err.startswith(f"error: eval_belief: {d} was made with eval_belief=None")
