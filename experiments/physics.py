@@ -353,18 +353,10 @@ def load_policy(run_dir: str):
     """(config, agent, params of run 0, epoch) from RUN_DIR's latest checkpoint."""
     import jax
 
-    from experiments.train import load_run
-    from globex_jax.checkpoint import Checkpoints
-    from globex_jax.run import Experiment
+    from experiments.checkpointed import restore_run
 
-    cfg, _, specs = load_run(run_dir)
-    exp = Experiment(cfg, specs)
-    record = dict(config=cfg.to_dict(), runs=[s.as_dict() for s in specs])
-    ckpt = Checkpoints(run_dir, cfg.max_to_keep)
-    try:
-        states, meta = ckpt.restore_latest(exp.abstract_state, record)
-    finally:
-        ckpt.close()
+    exp, states, meta = restore_run(run_dir)
+    cfg = exp.cfg
     params = jax.tree.map(lambda x: x[0], states.params)
     return cfg, exp.trainer.agent, params, int(meta["epoch"])
 
