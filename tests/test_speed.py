@@ -411,8 +411,12 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     gbs, source = row["HBM GB/s (from)"].split(" ", 1)
     # on this CPU XLA counts a loop's body once (loop_body_counted_once), so the HLO count is the step's
     assert source == ("(HLO count)" if speed.loop_body_counted_once(True, "bytes accessed") else "(XLA)")
-    step_s = float(row["train s"]) / 4
-    assert float(gbs) == pytest.approx((hlo if "HLO" in source else xla) / 1e3 / step_s, rel=0.05, abs=0.05)
+    # "train s" is printed rounded: the GB/s (from the unrounded time) lies between the figures of its two ends
+    text = row["train s"]
+    half = 0.5 * 10.0 ** -(len(text.partition(".")[2]))
+    mb = hlo if "HLO" in source else xla
+    lo, hi = (mb / 1e3 / ((float(text) + d) / 4) if float(text) + d > 0 else float("inf") for d in (half, -half))
+    assert lo - 0.05 <= float(gbs) <= hi + 0.05, (gbs, text, lo, hi)
     assert float(row["% of HBM"]) == pytest.approx(100 * float(gbs) / 100, rel=0.05, abs=0.05)
     assert float(row["rollout ms/seq step"]) == pytest.approx(1e3 * float(row["rollout s"]) / 40, rel=0.05)
     # the floor at the rollout's batch: seeds x B episodes side by side in a pass (tiny: max(2 + 2 x 2, 2 + 2))
