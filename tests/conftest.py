@@ -114,3 +114,14 @@ def smoke_worker(request):
     procs = [start_worker(script, names, "--xla_backend_optimization_level=0") for names in SMOKE_SPLIT]
     yield procs
     stop_workers(procs)
+
+
+def run_epochs(exp, epochs):
+    """The metrics rows of `epochs` epochs of `exp` from a fresh state, each epoch checked for non-finite values."""
+    states = exp.init_state()
+    rows = []
+    for e in range(epochs):
+        states, m = exp.epoch(states, e)
+        exp.check_finite(m, e)
+        rows.extend(exp.rows(m, e, wall_s=0.0))
+    return rows

@@ -12,21 +12,11 @@ from envs.registry import make_env
 from experiments.train import main
 from globex_jax.config import ConfigError, make_config, validate
 from globex_jax.run import Experiment, make_specs
-from tests.conftest import start_worker, stop_workers, tiny_config, worker_results
+from tests.conftest import run_epochs, start_worker, stop_workers, tiny_config, worker_results
 
 ALGOS = ("metacure", "globex-metacure")
 KEYS = {"epoch", "seed", "env_steps", "grad_steps", "wall_s", "adapt_return", "adapt_return_std", "explore_return",
         "evictions", "all_episode_return", "r_int"}
-
-
-def _run(exp, epochs):
-    states = exp.init_state()
-    rows = []
-    for e in range(epochs):
-        states, m = exp.epoch(states, e)
-        exp.check_finite(m, e)
-        rows.extend(exp.rows(m, e, wall_s=0.0))
-    return rows
 
 
 def _expected_env_steps(cfg, env, epochs):
@@ -43,15 +33,15 @@ def _expected_env_steps(cfg, env, epochs):
 def test_epoch_compiles_once_seeds_vmapped_match_solo_and_repeat_exactly(algo):
     cfg, env = tiny_config(algo=algo)
     exp = Experiment(cfg, make_specs([0, 1], {}), env)
-    rows = _run(exp, 2)
+    rows = run_epochs(exp, 2)
     assert exp.trace_count == 1 and len(rows) == 4
     for r in rows:
         assert KEYS | {f"loss/{n}" for n in exp.trainer.loss_names()} <= set(r)
         assert r["env_steps"] == _expected_env_steps(cfg, env, r["epoch"]) and r["evictions"] == 0
         assert all(math.isfinite(v) for v in r.values() if isinstance(v, float))
     assert rows[0]["adapt_return"] != rows[1]["adapt_return"], "the seeds differ"
-    assert _run(Experiment(cfg, make_specs([0, 1], {}), env), 2) == rows, "same seeds, same metrics"
-    solo = _run(Experiment(cfg, make_specs([1], {}), env), 2)
+    assert run_epochs(Experiment(cfg, make_specs([0, 1], {}), env), 2) == rows, "same seeds, same metrics"
+    solo = run_epochs(Experiment(cfg, make_specs([1], {}), env), 2)
     for ref, row in zip(solo, [r for r in rows if r["seed"] == 1]):
         for k, v in ref.items():
             if isinstance(v, float):

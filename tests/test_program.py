@@ -5,19 +5,9 @@ import numpy as np
 import pytest
 
 from globex_jax.run import Experiment, make_specs, parse_sweep
-from tests.conftest import tiny_config
+from tests.conftest import run_epochs, tiny_config
 
 KEYS = ["adapt_return", "adapt_return_std", "explore_return", "env_steps", "grad_steps", "evictions"]
-
-
-def _run(exp, epochs):
-    states = exp.init_state()
-    rows = []
-    for e in range(epochs):
-        states, m = exp.epoch(states, e)
-        exp.check_finite(m, e)
-        rows.extend(exp.rows(m, e, wall_s=0.0))
-    return rows
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +19,7 @@ def test_epoch_compiles_once_for_seeds_and_sweep(cfg_env):
     cfg, env = cfg_env
     specs = make_specs([0, 1], parse_sweep(["lr_q=0.0003,0.001,0.003"]))
     exp = Experiment(cfg, specs, env)
-    rows = _run(exp, 2)  # Experiment.epoch runs under jax.transfer_guard("disallow")
+    rows = run_epochs(exp, 2)  # Experiment.epoch runs under jax.transfer_guard("disallow")
     assert exp.trace_count == 1
     assert len(rows) == 2 * 6
     last = [r for r in rows if r["epoch"] == 2]
@@ -44,10 +34,10 @@ def test_epoch_compiles_once_for_seeds_and_sweep(cfg_env):
 
 def test_same_seed_is_deterministic_and_vmapped_seeds_match_solo(cfg_env):
     cfg, env = cfg_env
-    solo = {s: _run(Experiment(cfg, make_specs([s], {}), env), 1) for s in (0, 1)}
-    again = _run(Experiment(cfg, make_specs([0], {}), env), 1)
+    solo = {s: run_epochs(Experiment(cfg, make_specs([s], {}), env), 1) for s in (0, 1)}
+    again = run_epochs(Experiment(cfg, make_specs([0], {}), env), 1)
     assert again == solo[0]  # identical, wall_s included (it is fixed here)
-    both = _run(Experiment(cfg, make_specs([0, 1], {}), env), 1)
+    both = run_epochs(Experiment(cfg, make_specs([0, 1], {}), env), 1)
     for row in both:
         ref = solo[row["seed"]][0]
         for k, v in ref.items():
@@ -78,7 +68,7 @@ def test_chained_evaluation_runs_beside_the_epochs_and_leaves_them_unchanged(cfg
     jaxprs = {b: str(jax.make_jaxpr(exp._epoch)(exp.abstract_state(), exp.hyper, np.int32(0)))
               for b, exp in exps.items()}
     assert jaxprs["reset"] == jaxprs["chain"]
-    rows = {b: _run(exp, 2) for b, exp in exps.items()}
+    rows = {b: run_epochs(exp, 2) for b, exp in exps.items()}
     assert len(rows["chain"]) == len(rows["reset"]) == 4
     for reset, chain in zip(rows["reset"], rows["chain"]):
         assert set(CHAIN_KEYS) <= set(chain) and not set(CHAIN_KEYS) & set(reset)
