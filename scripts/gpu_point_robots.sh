@@ -3,7 +3,7 @@
 # per env and algorithm one program over seeds 0-4 (the comparison) and 100-102 (the calibration), crossed with
 # the KL weights 0.01, 1, 4, 10 (GLOBEX: beta_g = beta_l, tied; PEARL: beta_g); `cpu` preset, eval_belief=chain,
 # so every evaluation epoch reports both protocols (chain, and reset as the `_reset` keys) from the same
-# parameters. The weight is chosen on seeds 100-102 alone (`python -m experiments.calibrate`); the comparison then
+# parameters. The weight is chosen on seeds 100-102 alone (`python -m experiments.calibrate RUN_DIR... --field beta_g`); the comparison then
 # reads seeds 0-4 at the chosen weight, so the choice never sees the seeds it is judged on.
 #
 #   LIMIT=540 ENVS="point-robot point-robot-xy sparse-point-robot" bash scripts/gpu_point_robots.sh OUT_DIR
