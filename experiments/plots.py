@@ -2,8 +2,10 @@
 Fig. 3 from two trained runs.
 
     python -m experiments.plots fig3 RUN_GLOBEX RUN_PEARL [--out FILE] [--tasks N]
+        [--member-globex seed=S,FIELD=V] [--member-pearl seed=S,FIELD=V]
 
-fig3 loads each run directory's latest checkpoint (its first run: seed and sweep member) and draws, side by
+fig3 loads each run directory's latest checkpoint (its first run, or the seed and sweep member that
+--member-globex / --member-pearl name, e.g. `seed=0,beta_g=4`) and draws, side by
 side, GLOBEX and PEARL on the first N (4-6, default 5) test tasks: the two exploration episodes dashed, then
 10 adaptation trajectories per task, each with its own z_g sampled from the posterior of that exploration
 (the paper's §V-A), under the run's eval_belief. Writes FILE (default fig3.png) and the same figure as PDF
@@ -106,8 +108,47 @@ FIG3_TASKS = (4, 6)
 FIG3_ADAPTATIONS = 10  # "display 10 adaptation trajectories per task ... given z sampled from the posterior"
 
 
-def fig3_data(run_dir: str, n_tasks: int, adaptations: int = FIG3_ADAPTATIONS) -> dict:
-    """The trajectories Fig. 3 draws for the first run in `run_dir`, on its first n_tasks test tasks.
+def parse_member(text: str | None) -> dict[str, float] | None:
+    """`seed=0,beta_g=4` -> {"seed": 0.0, "beta_g": 4.0}; None stays None (the directory's first run)."""
+    from globex_jax.config import ConfigError
+
+    if text is None:
+        return None
+    out = {}
+    for item in text.split(","):
+        name, sep, value = item.partition("=")
+        try:
+            if not sep or not name.strip():
+                raise ValueError
+            out[name.strip()] = float(value)
+        except ValueError:
+            raise ConfigError(f"member: expected FIELD=VALUE pairs separated by commas (e.g. seed=0,beta_g=4), "
+                              f"got {text!r}") from None
+    return out
+
+
+def member_index(specs, member: dict[str, float] | None, run_dir: str) -> int:
+    """The index of the run of `specs` whose seed and swept values are `member` (all of them named)."""
+    from globex_jax.config import ConfigError
+
+    if member is None:
+        return 0
+    labels = [s.as_dict() for s in specs]
+    keys = set(labels[0])
+    if set(member) != keys:
+        raise ConfigError(f"member: the runs of {run_dir} are told apart by {', '.join(sorted(keys))}; "
+                          f"got {', '.join(sorted(member))}")
+    for i, d in enumerate(labels):
+        if all(float(d[k]) == v for k, v in member.items()):
+            return i
+    raise ConfigError(f"member: {run_dir} has no run with " + ", ".join(f"{k}={v:g}" for k, v in member.items())
+                      + "; it has " + "; ".join(s.label() for s in specs))
+
+
+def fig3_data(run_dir: str, n_tasks: int, adaptations: int = FIG3_ADAPTATIONS,
+              member: dict[str, float] | None = None) -> dict:
+    """The trajectories Fig. 3 draws for one run in `run_dir` (the first, or `member`), on its first n_tasks
+    test tasks.
 
     Runs the run's own evaluation protocol (eval_belief) on all of its test tasks, then for each of the first
     n_tasks `adaptations` adaptation episodes, each with a key of its own, so that each samples its own z_g from
@@ -130,7 +171,8 @@ def fig3_data(run_dir: str, n_tasks: int, adaptations: int = FIG3_ADAPTATIONS) -
         raise ConfigError(f"fig3: {run_dir} is a run of {cfg.algo}; Fig. 3 draws GLOBEX and PEARL runs")
     if n_tasks > cfg.num_test_tasks:
         raise ConfigError(f"tasks: {n_tasks} test tasks asked for, but {run_dir} has {cfg.num_test_tasks}")
-    one = jax.tree.map(lambda x: x[0], states)
+    idx = member_index(exp.specs, member, run_dir)
+    one = jax.tree.map(lambda x: x[idx], states)
     evaluate = tr.evaluate_chained if cfg.eval_belief == "chain" else tr.evaluate
     episode = make_episode_fn(tr.agent, deterministic=True, auto_reset=False)
 
@@ -147,7 +189,7 @@ def fig3_data(run_dir: str, n_tasks: int, adaptations: int = FIG3_ADAPTATIONS) -
 
     ev, adapt = jax.device_get(jax.jit(trajectories)(one.params, one.test_tasks, jax.random.PRNGKey(3)))
     return dict(
-        env=cfg.env, algo=cfg.algo, eval_belief=cfg.eval_belief, epoch=meta["epoch"], label=exp.specs[0].label(),
+        env=cfg.env, algo=cfg.algo, eval_belief=cfg.eval_belief, epoch=meta["epoch"], label=exp.specs[idx].label(),
         goals=np.asarray(one.test_tasks.goal[:n_tasks]),
         radius=SparsePointRobot.goal_radius if isinstance(exp.env, SparsePointRobot) else None,
         explore_position=ev["explore_position"], explore_valid=ev["explore_valid"],
@@ -236,13 +278,18 @@ def main(argv: list[str] | None = None) -> int:
     f3.add_argument("run_pearl", metavar="RUN_PEARL")
     f3.add_argument("--out", default="fig3.png", help="the PNG to write; the PDF goes beside it (default fig3.png)")
     f3.add_argument("--tasks", default="5", help=f"test tasks to show, {FIG3_TASKS[0]}-{FIG3_TASKS[1]} (default 5)")
+    for algo in ("globex", "pearl"):
+        f3.add_argument(f"--member-{algo}", dest=f"member_{algo}", default=None, metavar="seed=S,FIELD=V",
+                        help=f"the run of RUN_{algo.upper()} to draw, by its seed and swept values (default: "
+                             "its first run)")
     args = p.parse_args(argv)
     try:
         n = parse_tasks(args.tasks)
         out_dir = os.path.dirname(os.path.abspath(args.out))
         if not os.path.isdir(out_dir):
             raise ConfigError(f"out: the directory {out_dir} does not exist")
-        runs = [fig3_data(d, n) for d in (args.run_globex, args.run_pearl)]
+        members = [parse_member(args.member_globex), parse_member(args.member_pearl)]
+        runs = [fig3_data(d, n, member=m) for d, m in zip((args.run_globex, args.run_pearl), members)]
         if runs[0]["env"] != runs[1]["env"]:
             raise ConfigError(f"fig3: {args.run_globex} is on {runs[0]['env']} but {args.run_pearl} on "
                               f"{runs[1]['env']}; Fig. 3 compares one environment")

@@ -98,7 +98,22 @@ FIG3_BAD = [
     (["--tasks", "7"], "tasks"),
     (["--tasks", "four"], "tasks"),
     (["--out", "/no/such/dir/fig3.png"], "out"),
+    (["--tasks", "4", "--member-globex", "seed=3"], "member"),
+    (["--member-pearl", "beta_g"], "member"),
+    (["--tasks", "4", "--member-globex", "seed=0,beta_g=4"], "member"),
 ]
+
+
+def test_fig3_member_picks_the_run_by_seed_and_swept_values():
+    from experiments.plots import member_index, parse_member
+    from globex_jax.run import make_specs
+
+    specs = make_specs([0, 1], {"beta_g": [0.01, 4.0]})
+    for i, s in enumerate(specs):
+        text = ",".join(f"{k}={v}" for k, v in s.as_dict().items())
+        assert member_index(specs, parse_member(text), "d") == i
+    assert member_index(specs, None, "d") == 0
+    assert specs[member_index(specs, parse_member("beta_g=4,seed=1"), "d")].as_dict() == {"seed": 1, "beta_g": 4.0}
 
 
 @pytest.mark.parametrize("args,field", FIG3_BAD, ids=[" ".join(a) for a, _ in FIG3_BAD])
