@@ -127,7 +127,9 @@ def load_run_dir(run_dir: str) -> list[Run]:
 
 
 def _runs(run_dir: str, record: dict, rows: list[dict]) -> list[Run]:
-    config, swept_fields = record["config"], sorted(record.get("sweep", {}))
+    # A tied sweep (`--sweep beta_g,beta_l=...`) is recorded under the key "beta_g,beta_l": each field is swept.
+    config = record["config"]
+    swept_fields = sorted({f for key in record.get("sweep", {}) for f in key.split(",")})
     by_run: dict[tuple, list[dict]] = {}
     for row in rows:
         by_run.setdefault(_run_key(row, swept_fields), []).append(row)

@@ -22,7 +22,7 @@ def write_run_dir(path, algo, fields, rng, offset, chain=True):
     (tied) at WEIGHTS, seeds SEEDS + CALIB, adapt_return drawn around `offset(weight, seed)`."""
     os.makedirs(path)
     cfg, _ = tiny_config(algo=algo)
-    sweep = {f: WEIGHTS for f in fields}
+    sweep = {",".join(fields): WEIGHTS}  # as train records a tied sweep (`--sweep beta_g,beta_l=...`)
     runs = [dict(seed=s, **{f: w for f in fields}) for s in SEEDS + CALIB for w in WEIGHTS]
     record = dict(config=cfg.to_dict(), preset="tiny", seeds=SEEDS + CALIB, sweep=sweep, runs=runs,
                   versions={"jax": "x"}, device="cpu")
