@@ -208,7 +208,7 @@ def draw_tsne(group: Group, entries: list, stem: str) -> tuple[list[np.ndarray |
             ax.scatter(xy[:, 0], xy[:, 1], c=c, cmap=cmap, norm=norm, s=28, edgecolors="k", linewidths=0.3)
         else:
             ax.text(0.5, 0.5, "one task: no t-SNE", ha="center", va="center", transform=ax.transAxes)
-        ax.set_title(f"{_run_title(run)}: {len(zg)} test tasks, perplexity {tsne_perplexity(len(zg)):.3g}",
+        ax.set_title(f"{_run_title(run)}\n{len(zg)} test tasks, perplexity {tsne_perplexity(len(zg)):.3g}",
                      fontsize=9)
         ax.set_xticks([])
         ax.set_yticks([])

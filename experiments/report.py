@@ -1,7 +1,7 @@
 """Results tables and figures from run directories, with statistics over seeds.
 
     python -m experiments.report RUN_DIR... --out results/NAME [--baseline pearl] [--vary FIELD,...]
-        [--allow-commit-mismatch] [--bootstrap-reps N]
+        [--seeds S,S,...] [--allow-commit-mismatch] [--bootstrap-reps N]
 
 Runs (each seed and swept value of each directory) are grouped by env, algorithm, preset and variant fields
 (the swept fields and those named by --vary); the seeds of a group may come from several directories. Writes to
@@ -233,6 +233,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--vary", action="append", default=[], metavar="FIELD,...",
                    help="config fields whose values tell groups apart (as swept fields do), e.g. c_mi for "
                         "ablation runs made with --set; repeatable")
+    p.add_argument("--seeds", default=None, metavar="S,S,...",
+                   help="only these seeds of the run directories (e.g. the compared seeds of a calibration grid)")
     p.add_argument("--allow-commit-mismatch", action="store_true",
                    help="merge the seeds of runs made at different git commits")
     p.add_argument("--bootstrap-reps", type=int, default=stats.BOOTSTRAP_REPS,
@@ -247,6 +249,17 @@ def report(args, command: list[str]) -> tuple[list[str], list[str]]:
     if args.bootstrap_reps <= 0:
         raise ReportError(f"bootstrap-reps: must be positive, got {args.bootstrap_reps}")
     runs = [run for d in args.run_dirs for run in load_run_dir(d)]
+    if args.seeds is not None:
+        from globex_jax.config import ConfigError
+        from globex_jax.run import parse_seeds
+
+        try:
+            keep = set(parse_seeds(args.seeds))
+        except ConfigError as e:
+            raise ReportError(str(e)) from None
+        runs = [r for r in runs if r.seed in keep]
+        if not runs:
+            raise ReportError(f"seeds: no run of {', '.join(args.run_dirs)} has seed {args.seeds}")
     vary = [f.strip() for item in args.vary for f in item.split(",") if f.strip()]
     groups = group_runs(runs, vary, args.allow_commit_mismatch)
     summary, notes = summarize(groups, args.baseline, args.bootstrap_reps)

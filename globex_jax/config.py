@@ -275,6 +275,16 @@ PAPER: dict[str, dict[str, Any]] = {
     ),
 }
 
+# The KL weights of the point robots, calibrated (`scripts/gpu_point_robots.sh`, `python -m experiments.calibrate`;
+# results/point-robots): 0.01, 1, 4 and 10 on seeds 100-102 of the `cpu` preset, eval_belief=chain, one NVIDIA H200,
+# 2026-12-22; the best mean final performance (reset protocol) over those seeds. GLOBEX's is beta_g = beta_l, tied.
+# Every preset takes them; point-robot-oracle (a diagnostic) keeps 0.01 and PEARL's 0.1.
+CALIBRATED_KL: dict[str, dict[str, float]] = {
+    "point-robot": {"globex": 10.0, "pearl": 0.01},
+    "point-robot-xy": {"globex": 1.0, "pearl": 10.0},
+    "sparse-point-robot": {"globex": 10.0, "pearl": 1.0},
+}
+
 # The MetaCURE family's settings over PAPER's (SPEC_METACURE section 7). An env without an entry gets PAPER's
 # schedule with batch_size = context_batch (MetaCURE pairs RL row j with context position j).
 METACURE_PAPER: dict[str, dict[str, Any]] = {
@@ -350,6 +360,10 @@ def make_config(
     metacure = algo in METACURE_ALGOS
     if algo == "pearl":
         kw["beta_g"] = 0.1  # PEARL's KL weight (SPEC section 6)
+    if algo in CALIBRATED_KL.get(env, {}):
+        kw["beta_g"] = CALIBRATED_KL[env][algo]
+        if algo == "globex":
+            kw["beta_l"] = CALIBRATED_KL[env][algo]  # tied: the calibration swept beta_g = beta_l
     if metacure:
         kw.update(METACURE_PAPER.get(env, dict(batch_size=kw["context_batch"])))
         if algo == "metacure":

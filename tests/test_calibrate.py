@@ -102,3 +102,19 @@ def test_bad_input_is_one_line_and_exit_2(grid, tmp_path, capsys, extra, message
     assert calibrate.main(args + extra) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and message in err and "\n" not in err
+
+
+def test_the_calibrated_kl_weights_reach_every_preset_of_the_point_robots():
+    from globex_jax.config import CALIBRATED_KL, make_config
+
+    for env, chosen in CALIBRATED_KL.items():
+        chosen_file = json.load(open(os.path.join(os.path.dirname(__file__), "..", "results", "point-robots",
+                                                  "chosen.json")))
+        assert chosen == chosen_file[env], env  # the presets hold what the committed calibration chose
+        for preset in ("paper", "cpu", "tiny"):
+            g, p = make_config(env, "globex", preset), make_config(env, "pearl", preset)
+            assert (g.beta_g, g.beta_l) == (chosen["globex"], chosen["globex"])  # tied
+            assert p.beta_g == chosen["pearl"]
+            assert make_config(env, "globex", preset, {"beta_g": 3.0}).beta_g == 3.0  # an override still wins
+    oracle = make_config("point-robot-oracle", "pearl", "cpu")
+    assert oracle.beta_g == 0.1 and make_config("cheetah-vel", "globex", "cpu").beta_g == 0.01

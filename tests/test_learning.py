@@ -19,6 +19,8 @@ LEARN = dict(
     grad_steps_per_epoch=500,
     epochs=50,
     eval_every=1,
+    beta_g=0.01,  # the weight these gates were measured with, before the point robots' KL calibration
+    beta_l=0.01,
 )
 # Measured on the 2-core CPU with the point robot's observation (x, y, d), seed 1 (2026-12-18, at 2e2887f):
 # -19.77 at the first evaluation, -15.45 over epochs 46-50 (-17.9 at epoch 50), so a gain of 4.31. The gates are

@@ -392,3 +392,17 @@ def test_ablation_variants_are_labelled_by_what_they_change_and_each_tested(tiny
     assert all(r["baseline"] == "pearl" and r["test"] == "paired" for r in table[:4])
     # The c_mi=0 runs are copies of the main runs' rows: the same statistics.
     assert table[1]["adapt_return_mean"] == table[0]["adapt_return_mean"]
+
+
+def test_seeds_keeps_only_the_named_seeds(tiny_runs, tmp_path, capsys):
+    whole = tiny_runs["globex"]
+    one = copy_run(whole, str(tmp_path / "one"), seeds={1})
+    assert run_report([whole, tiny_runs["pearl"]], tmp_path / "a", "--seeds", "1") == 0
+    assert run_report([one, copy_run(tiny_runs["pearl"], str(tmp_path / "p1"), seeds={1})], tmp_path / "b") == 0
+    a, b = read_csv(tmp_path / "a" / "table.csv"), read_csv(tmp_path / "b" / "table.csv")
+    strip = lambda rows: [{k: v for k, v in r.items() if k not in ("run_dirs", "dirs")} for r in rows]  # noqa: E731
+    assert [r["seeds"] for r in a] == ["1", "1"] and strip(a) == strip(b)
+    for bad, message in (("7", "seeds: no run of"), ("x", "seeds: expected")):
+        assert run_report([whole], tmp_path / "c", "--seeds", bad) == 2
+        err = capsys.readouterr().err.strip()
+        assert len(err.splitlines()) == 1 and err.startswith(f"error: {message}"), err
