@@ -2,11 +2,13 @@
 
     python -m experiments.train --env point-robot --algo globex --seeds 0 --out runs/NAME
         [--preset paper|cpu|tiny] [--epochs N] [--set field=value ...] [--sweep field=v1,v2 ...]
-    python -m experiments.train --resume runs/NAME
+        [--devices N|all]
+    python -m experiments.train --resume runs/NAME [--devices N|all]
     python -m experiments.train --config runs/NAME/config.json --out runs/AGAIN [--set ...]
     python -m experiments.train --list-fields [--env ENV] [--algo ALGO]
 
-Seeds and sweep values run as one vmapped program. Writes config.json, checkpoints/, metrics.jsonl,
+Seeds and sweep values run as one vmapped program; --devices shards those runs over local devices
+(the run count must divide over them). Writes config.json, checkpoints/, metrics.jsonl,
 metrics.csv, TensorBoard events, summary.json and PNG plots to --out. SIGINT or SIGTERM stops the run
 after the epoch in flight, with a checkpoint that --resume continues from.
 
@@ -44,6 +46,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seeds", help=f"comma-separated seeds in [0, 2**32), run as one vmapped program; default "
                                    f"{DEFAULTS['seeds']}")
     p.add_argument("--epochs", type=str, default=None, help="number of epochs (overrides the preset)")
+    p.add_argument("--devices", default=None, metavar="N|all",
+                   help="shard the runs (seeds x sweep values) over N local devices, or all of them, in one "
+                        "compiled program; the number of runs must divide by N (refused otherwise, before "
+                        "compiling; no padding). Not part of the config: a --resume may use another count. "
+                        "Default 1")
     p.add_argument("--out", default=None, help="run directory")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="FIELD=VALUE",
                    help="override a config field (--list-fields names them); repeatable")
@@ -371,18 +378,23 @@ def setup(args):
                               episode_length=env.episode_length)
             specs = make_specs(parse_seeds(seeds_text), sweep)
         check_sweep(cfg, overrides, sweep)
-    return Experiment(cfg, specs, env, sweep), out, preset  # the Experiment validates before anything compiles
+    from globex_jax.run import resolve_devices
+
+    devices = resolve_devices(args.devices)
+    # The Experiment validates (the config, then the runs over the devices) before anything compiles.
+    return Experiment(cfg, specs, env, sweep, devices=devices), out, preset
 
 
 def run_record(exp, preset: str, argv) -> dict:
-    """config.json: the config, runs, seeds and sweep, and what it ran with (command, versions, git, device)."""
+    """config.json: the config, runs, seeds and sweep, and what it ran with (command, versions, git, device and
+    the number of devices the first process sharded the runs over; a resume may use another)."""
     import jax
 
     specs = exp.specs
     return dict(config=exp.cfg.to_dict(), runs=[s.as_dict() for s in specs], preset=preset,
                 seeds=list(dict.fromkeys(s.seed for s in specs)), sweep=exp.sweep,
                 command=["python", "-m", "experiments.train", *argv], versions=versions(), git=git_record(),
-                device=str(jax.devices()[0].device_kind))
+                device=str(jax.devices()[0].device_kind), devices=exp.devices)
 
 
 def train(args, argv) -> int:
@@ -479,7 +491,7 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
                 done = e + 1
                 stopping = stop.signum is not None or done == stop_after
                 if done % cfg.checkpoint_every == 0 or done == cfg.epochs or stopping:
-                    ckpt.save(done, states, dict(record, wall_s=wall_s))
+                    ckpt.save(done, states, dict(record, wall_s=wall_s, devices=exp.devices))
                 if rows:
                     latest = progress_returns([r["adapt_return"] for r in rows])
                 bar.set_postfix_str(f"env steps {int(metrics['env_steps'][0])}, adapt_return {latest}",
@@ -537,7 +549,7 @@ def write_summary(exp, out: str, preset: str, states, rows_all: list[dict], timi
         runs.append(dict(spec.as_dict(), **exp.finals(mine), env_steps=mine[-1]["env_steps"],
                          epochs=mine[-1]["epoch"], evictions=mine[-1]["evictions"]))
     summary = dict(env=cfg.env, algo=cfg.algo, preset=preset, eval_belief=cfg.eval_belief, swept_fields=swept,
-                   runs=runs, **timing,
+                   runs=runs, devices=exp.devices, **timing,
                    plots=[os.path.basename(p) for p in plot_paths])
     with open(os.path.join(out, "summary.json"), "w") as f:
         json.dump(summary, f, indent=2)

@@ -3,6 +3,12 @@
 Seeds and sweep values are one leading batch axis R of the TrainState and of
 `Hyper`; the epoch is `jit(vmap(epoch))`, compiled once ahead of time. Between
 epochs Python only logs, checks for non-finite values and checkpoints.
+
+With `devices` > 1 that run axis is sharded over the local devices: a 1-D mesh named `runs`, every
+TrainState and Hyper leaf placed with NamedSharding(mesh, P("runs")), and the epoch one compiled program,
+`jit(shard_map(vmap(epoch)))`, in which each device vmaps over its R / devices runs. The runs are
+independent, so the program has no collectives; the epoch index is replicated. R must divide over the
+devices (refused otherwise, before anything compiles: no padding runs).
 """
 
 from __future__ import annotations
@@ -141,10 +147,48 @@ def seed_keys(seed: int) -> SeedKeys:
     return SeedKeys(*jax.random.split(jax.random.PRNGKey(seed), 3))
 
 
-def _placed(tree):
-    """ShapeDtypeStructs of `tree` on the default device, committed to it."""
-    device = jax.sharding.SingleDeviceSharding(jax.devices()[0])
-    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=device), tree)
+RUNS = "runs"  # the mesh axis the stacked runs are sharded along
+
+
+def _placed(tree, sharding=None):
+    """ShapeDtypeStructs of `tree` placed with `sharding`; by default on the default device, committed to it."""
+    if sharding is None:
+        sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    return jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=sharding), tree)
+
+
+def resolve_devices(text: str | int | None) -> int:
+    """`--devices`: a positive number of local devices, or `all`; None is the default, 1 device.
+
+    Raises ConfigError for anything else, or for more devices than this process can see."""
+    available = jax.local_devices()
+    if text is None:
+        return 1
+    if str(text).strip().lower() == "all":
+        return len(available)
+    try:
+        n = int(text)
+    except ValueError:
+        raise ConfigError(f"devices: expected a positive number of devices or 'all', got {text!r}") from None
+    if n < 1:
+        raise ConfigError(f"devices: expected a positive number of devices or 'all', got {text!r}")
+    if n > len(available):
+        platform = available[0].platform
+        hint = (" (a CPU shows as one device unless XLA_FLAGS=--xla_force_host_platform_device_count=N is set "
+                "before jax starts)" if platform == "cpu" else "")
+        raise ConfigError(f"devices: --devices {n} asks for more devices than the {len(available)} local "
+                          f"{platform} device{'s' * (len(available) > 1)} available{hint}")
+    return n
+
+
+def check_divides(n_runs: int, devices: int) -> None:
+    """The runs are sharded evenly: refuse a run count that does not divide over the devices."""
+    if n_runs % devices:
+        fits = [d for d in range(1, len(jax.local_devices()) + 1) if n_runs % d == 0]
+        raise ConfigError(
+            f"devices: {n_runs} run{'s' * (n_runs > 1)} (seeds x sweep values) cannot be split evenly over "
+            f"--devices {devices}; pass a --devices that divides {n_runs} ({', '.join(map(str, fits))} here), or "
+            f"a multiple of {devices} runs")
 
 
 def _stack(trees):
@@ -155,39 +199,80 @@ class Experiment:
     """Everything of one batched run that is fixed before the first epoch."""
 
     def __init__(self, cfg: Config, specs: list[RunSpec], env: MetaEnv | None = None,
-                 sweep: dict[str, list[float]] | None = None):
+                 sweep: dict[str, list[float]] | None = None, devices: int = 1):
         """sweep: the sweep the specs were made from (`parse_sweep`'s form, tied fields grouped); by default
-        each swept field of the specs on its own."""
+        each swept field of the specs on its own. devices: local devices the runs are sharded over
+        (`resolve_devices`); it must divide the number of runs."""
         self.env = env if env is not None else make_env(cfg.env)
         self.sweep = sweep if sweep is not None else {
             k: list(dict.fromkeys(dict(s.swept)[k] for s in specs)) for k, _ in specs[0].swept}
         validate(cfg, self.env)
         for spec in specs:
             validate(cfg.replace(**dict(spec.swept)), self.env)
+        if not 1 <= devices <= len(jax.local_devices()):
+            resolve_devices(devices)  # raises its message
+        check_divides(len(specs), devices)
         jax.config.update("jax_default_matmul_precision", cfg.matmul_precision)
         self.cfg, self.specs = cfg, specs
+        self.devices = devices
+        # One device: the programs and placements of a run without sharding, unchanged. Several: the run axis
+        # of every batched argument and result is split over a 1-D mesh, and the epoch index is replicated.
+        self.mesh = None
+        self.runs_sharding = self.replicated = None  # None: the default device, as jit places it
+        if devices > 1:
+            self.mesh = jax.sharding.Mesh(np.array(jax.local_devices()[:devices]), (RUNS,))
+            self.runs_sharding = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec(RUNS))
+            self.replicated = jax.sharding.NamedSharding(self.mesh, jax.sharding.PartitionSpec())
         # The algorithm's own trainer and traced hyperparameters, by name (globex_jax/algos).
         self.algorithm = algorithm(cfg.algo)
         self.trainer = self.algorithm.make_trainer(cfg, self.env)
-        self.hyper = _stack([self.algorithm.hyper.from_config(cfg, dict(s.swept)) for s in specs])
+        self.hyper = self._put(_stack([self.algorithm.hyper.from_config(cfg, dict(s.swept)) for s in specs]))
         self.trace_count = 0
         self._compiled: Callable | None = None
         self.compile_s = 0.0
+        batched_epoch = self.over_runs(self.trainer.epoch, (0, 0, None))
 
         def epoch(states, hypers, epoch_idx):
             self.trace_count += 1  # a Python side effect: runs once per trace, never per call
-            return jax.vmap(self.trainer.epoch, in_axes=(0, 0, None))(states, hypers, epoch_idx)
+            return batched_epoch(states, hypers, epoch_idx)
 
-        self._epoch = jax.jit(epoch, donate_argnums=0)
-        self._init = jax.jit(jax.vmap(self.trainer.init))
+        self._epoch = self._jit(epoch, (0, 0, None), donate_argnums=0)
+        self._init = self._jit(self.over_runs(self.trainer.init, (0, 0, 0)), (0, 0, 0))
         # eval_belief=chain: the chained evaluation is sequential over test tasks, so it is a program of its
         # own, run after each evaluation epoch's program (the epoch's own, reset, evaluation runs as always),
         # with keys from a stream of its own, so that it leaves the training and the reset metrics unchanged.
         self._chain = None
         if cfg.eval_belief == "chain":
-            self.chain_keys = jnp.stack([seed_keys(s.seed).chain for s in specs])
-            self._chain = jax.jit(jax.vmap(self._chained_summary, in_axes=(0, 0, 0, None)))
+            self.chain_keys = self._put(jnp.stack([seed_keys(s.seed).chain for s in specs]))
+            self._chain = self._jit(self.over_runs(self._chained_summary, (0, 0, 0, None)), (0, 0, 0, None))
         self._chain_compiled: Callable | None = None
+
+    def over_runs(self, fn: Callable, in_axes: tuple) -> Callable:
+        """`fn` of one run, vmapped over the runs (arguments with axis 0; None: unbatched, shared by all).
+
+        With several devices, shard_map over the mesh: each device vmaps over its share of the runs, so the
+        program is the one-device program on R / devices runs, with no communication between devices."""
+        batched = jax.vmap(fn, in_axes=in_axes)
+        if self.mesh is None:
+            return batched
+        P = jax.sharding.PartitionSpec
+        return jax.shard_map(batched, mesh=self.mesh, in_specs=tuple(P(RUNS) if a == 0 else P() for a in in_axes),
+                             out_specs=P(RUNS), check_vma=False)
+
+    def _jit(self, fn: Callable, in_axes: tuple, **kw) -> Callable:
+        """jit, with the run-axis sharding on the batched arguments and every result when sharded."""
+        if self.mesh is None:
+            return jax.jit(fn, **kw)
+        shardings = tuple(self.runs_sharding if a == 0 else self.replicated for a in in_axes)
+        return jax.jit(fn, in_shardings=shardings, out_shardings=self.runs_sharding, **kw)
+
+    def _put(self, tree):
+        """A stacked tree (leading axis: the runs) placed as the compiled programs take it."""
+        return tree if self.mesh is None else jax.device_put(tree, self.runs_sharding)
+
+    def placed(self, tree):
+        """ShapeDtypeStructs of a stacked tree with the placement the compiled programs are lowered for."""
+        return _placed(tree, self.runs_sharding)
 
     def _chained_summary(self, params, test_tasks, chain_key, epoch_idx):
         results = self.trainer.evaluate_chained(params, test_tasks, jax.random.fold_in(chain_key, epoch_idx))
@@ -205,7 +290,7 @@ class Experiment:
 
     def abstract_state(self) -> TrainState:
         """init_state's shapes, dtypes and placement, traced but not run: the target a checkpoint restores into."""
-        return _placed(jax.eval_shape(self._init, *self._init_args()))
+        return self.placed(jax.eval_shape(self._init, *self._init_args()))
 
     def state_bytes(self) -> int:
         """The stacked TrainState's size, from its shapes (traced, not run)."""
@@ -217,13 +302,16 @@ class Experiment:
         return sum(x.size * x.dtype.itemsize for x in jax.tree.leaves(shapes))
 
     def check_memory(self) -> int:
-        """Refuse a run whose state cannot fit, before anything compiles; returns the state's bytes.
+        """Refuse a run whose state cannot fit, before anything compiles; returns the state's bytes (all runs).
 
-        The state lives on the device, and each checkpoint copies it into host memory. On a GPU the device's
-        limit is its allocator's `bytes_limit`; on the CPU the device is host memory, which then holds both.
+        The state lives on the devices, each holding its R / devices runs, and each checkpoint copies all of it
+        into host memory. On a GPU each device's limit is its allocator's `bytes_limit`; on the CPU the devices
+        are host memory, which then holds the state and its copy.
         """
         need = self.state_bytes()
-        device = jax.devices()[0]
+        per_device = need // self.devices
+        devices = jax.local_devices()[:self.devices]
+        device = devices[0]
         host = available_host_memory()
         n = len(self.specs)
         what = f"{n} run{'s' * (n > 1)} of this config"
@@ -234,12 +322,17 @@ class Experiment:
                     f"checkpoint's host copy, and {_gib(host)} GiB of memory is available; shrink the schedule "
                     "(epochs, steps), the task counts or the number of runs")
         else:
-            limit = (device.memory_stats() or {}).get("bytes_limit")
-            if limit is not None and need > limit:
+            limits = [(d.memory_stats() or {}).get("bytes_limit") for d in devices]
+            limits = [x for x in limits if x is not None]
+            limit = min(limits) if limits else None
+            if limit is not None and per_device > limit:
+                share = (f"{_gib(per_device)} GiB on each of {self.devices} devices" if self.devices > 1
+                         else f"{_gib(need)} GiB")
+                more = ", or run it over more --devices" if self.devices < len(jax.local_devices()) else ""
                 raise ConfigError(
-                    f"memory: the training state of {what} takes about {_gib(need)} GiB and {device.device_kind} "
+                    f"memory: the training state of {what} takes about {share} and {device.device_kind} "
                     f"can hold {_gib(limit)} GiB; shrink the schedule (epochs, steps), the task counts or the "
-                    "number of runs")
+                    f"number of runs{more}")
             if need > host:
                 raise ConfigError(f"memory: a checkpoint of {what} needs about {_gib(need)} GiB of host memory "
                                   f"and {_gib(host)} GiB is available")
@@ -251,9 +344,9 @@ class Experiment:
             t0 = time.perf_counter()
             # Lowered against explicit placements, not the arrays' own: init's arrays are uncommitted and
             # restored ones committed, and the two lower to different programs with different float results.
-            self._compiled = self._epoch.lower(_placed(states), self.hyper, jnp.int32(0)).compile()
+            self._compiled = self._epoch.lower(self.placed(states), self.hyper, jnp.int32(0)).compile()
             if self._chain is not None:
-                self._chain_compiled = self._chain.lower(_placed(states.params), _placed(states.test_tasks),
+                self._chain_compiled = self._chain.lower(self.placed(states.params), self.placed(states.test_tasks),
                                                          self.chain_keys, jnp.int32(0)).compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
@@ -265,7 +358,7 @@ class Experiment:
         parameters (those its own evaluation used), adding the *_chain metrics.
         """
         self.compile(states)
-        ep = jax.device_put(np.int32(epoch_idx))
+        ep = jax.device_put(np.int32(epoch_idx), self.replicated)
         with jax.transfer_guard("disallow"):
             states, metrics = self._compiled(states, self.hyper, ep)
             if self._chain is not None and is_eval_epoch(epoch_idx, self.cfg):
