@@ -20,7 +20,9 @@ TOLERANCE = 1e-3  # |adapt_return difference| allowed between device counts (iss
 @pytest.fixture(scope="module")
 def devices_run():
     script = os.path.join(os.path.dirname(os.path.abspath(__file__)), "devices_worker.py")
-    proc = start_worker(script, [], "--xla_force_host_platform_device_count=4")
+    # Three device counts compile three epoch programs; a lower LLVM optimisation level halves their compiles
+    # (as for the smoke worker), and every run of the comparison is compiled with it.
+    proc = start_worker(script, [], "--xla_force_host_platform_device_count=4 --xla_backend_optimization_level=0")
     try:
         return worker_results(proc, timeout=900)
     finally:
