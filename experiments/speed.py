@@ -779,6 +779,13 @@ def peak_memory_gib(device) -> str:
     return f"{stats['peak_bytes_in_use'] / 2**30:.2f}"
 
 
+def peak_memory_per_device_gib(devices) -> str:
+    """The largest peak_bytes_in_use of `devices` (the ones a sharded run used), or n/a (a CPU keeps none)."""
+    peaks = [peak_memory_gib(d) for d in devices]
+    known = [float(p) for p in peaks if p != "n/a"]
+    return f"{max(known):.2f}" if known else "n/a"
+
+
 def _hms(seconds: float) -> str:
     if not np.isfinite(seconds):
         return "-"
@@ -806,6 +813,13 @@ class TrainerFigures:
     hlo_step_bytes: float = float("nan")  # the same, counted on the optimised HLO (HloBytes.step_bytes)
     hlo_how: str = ""  # which loop the HLO count took as the step
     sequential_steps: int = 0  # the rollout's sequential env steps: 2 passes x H
+    devices: int = 1  # the seeds are sharded over this many local devices (Experiment(devices=...))
+    state_bytes: int = 0  # the stacked TrainState of all seeds (each device holds 1 / devices of it)
+
+    @property
+    def runs_per_hour(self) -> float:
+        """Whole runs (seeds) finished per hour at the timed epoch's time: seeds x 3600 / (epochs x epoch s)."""
+        return self.seeds * 3600.0 / (self.epochs * self.epoch_s)
 
     @property
     def steps_per_s(self) -> float:
@@ -840,16 +854,18 @@ def _progress(msg: str) -> None:
     print(f"  {msg}", file=sys.stderr, flush=True)
 
 
-def phase_programs(tr, placed, hyper, epoch_idx) -> dict:
+def phase_programs(tr, placed, hyper, epoch_idx, over_runs=None) -> dict:
     """The trainer's two phases, each vmapped over the seeds as the epoch runs them: name -> (fn, args).
 
     rollout: the next epoch's collection, beside this epoch's evaluation on an evaluation epoch (`epoch_idx`,
     unbatched as in the epoch); train: the pending collection's buffer writes, then the gradient steps. Both
-    return (state, metrics).
+    return (state, metrics). over_runs: how a one-run function is batched (`Experiment.over_runs`, sharded over
+    the devices where there are several); by default jax.vmap.
     """
+    over_runs = over_runs or (lambda fn, in_axes: jax.vmap(fn, in_axes=in_axes))
     return dict(
-        rollout=(jax.vmap(tr.rollout, in_axes=(0, None)), (placed, epoch_idx)),
-        train=(jax.vmap(lambda s, h: tr.train(tr.write(s), h)), (placed, hyper)),
+        rollout=(over_runs(tr.rollout, (0, None)), (placed, epoch_idx)),
+        train=(over_runs(lambda s, h: tr.train(tr.write(s), h), (0, 0)), (placed, hyper)),
     )
 
 
@@ -889,20 +905,22 @@ def config_from(args):
 
 
 def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, bool], fused: bool,
-                  phases=("rollout", "train")) -> TrainerFigures:
-    """Compile and time the fused epoch and its two phases for `n_seeds` vmapped seeds.
+                  phases=("rollout", "train"), devices: int = 1) -> TrainerFigures:
+    """Compile and time the fused epoch and its two phases for `n_seeds` vmapped seeds, sharded over
+    `devices` local devices as `experiments.train --devices` runs them.
 
     once: loop_body_counted_once for XLA's flops of the lowered and of the compiled program, and for its
     bytes accessed of the compiled program."""
-    from globex_jax.run import Experiment, _placed, make_specs
+    from globex_jax.run import Experiment, make_specs
 
-    exp = Experiment(cfg, make_specs(list(range(n_seeds)), {}), env)
+    exp = Experiment(cfg, make_specs(list(range(n_seeds)), {}), env, devices=devices)
     tr = exp.trainer
     t0 = time.perf_counter()
     states = jax.block_until_ready(exp.init_state())  # includes compiling init and the initial collection
     init_s = time.perf_counter() - t0
-    _progress(f"{n_seeds} seed(s): init (compile + initial collection) {init_s:.1f} s")
-    placed = _placed(states)
+    on = f" over {devices} devices" if devices > 1 else ""
+    _progress(f"{n_seeds} seed(s){on}: init (compile + initial collection) {init_s:.1f} s")
+    placed = exp.placed(states)
     _progress(f"timing epoch 0: {timed_epoch_kind(cfg)}")
 
     def timed(fn, *args):
@@ -913,7 +931,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     compile_s, epoch_s = float("nan"), float("nan")
     # Epoch 0 is timed, fused and in phases: it evaluates with eval_every=1 (the paper's); with eval_every > 1
     # it only collects (timed_epoch_kind).
-    ep0 = jax.device_put(np.int32(0))
+    ep0 = jax.device_put(np.int32(0), exp.replicated)
     if fused:
         compile_s = exp.compile(states)
         _progress(f"fused epoch compiled in {compile_s:.1f} s")
@@ -933,7 +951,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
         return c, time.perf_counter() - t
 
     nan = float("nan")
-    programs = phase_programs(tr, placed, exp.hyper, ep0)
+    programs = phase_programs(tr, placed, exp.hyper, ep0, exp.over_runs)
     compiled, compile_times = {}, {}
     for name in phases:
         compiled[name], compile_times[name] = compile_phase(name, programs[name][0], *programs[name][1])
@@ -945,14 +963,16 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     hlo_how = ""
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
-        flops = matmul_flops(programs["train"][0], *programs["train"][1])
+        # counted on the unsharded program: a shard_map's body holds one device's share of the seeds
+        flops = matmul_flops(*phase_programs(tr, placed, exp.hyper, ep0)["train"])
         per = G * n_seeds * 1e9
         xla = [_flops(lowered["train"]) * (G if once[0] else 1), _flops(compiled["train"]) * (G if once[1] else 1)]
         xla = [f"{x / per:.2f}" if x > 0 else "n/a" for x in xla]
         _progress(f"train phase GFLOP per step and seed: {flops / per:.2f} in matmuls (jaxpr); XLA's cost "
                   f"analysis {xla[0]} (lowered), {xla[1]} (compiled for {jax.devices()[0].platform})")
         # HBM bytes of one step: XLA's "bytes accessed" of the compiled phase (its loop body counted once, or
-        # every trip: then over G), and the count of the step loop's body in the optimised HLO.
+        # every trip: then over G), and the count of the step loop's body in the optimised HLO. Sharded over
+        # several devices, the compiled module is one device's (its share of the seeds): bytes per device.
         total = xla_cost(compiled["train"], "bytes accessed")
         if total > 0:
             xla_bytes = total if once[2] else total / G
@@ -985,10 +1005,11 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
         seeds=n_seeds, init_s=init_s, compile_s=compile_s,
         phase_compile_s=tuple(compile_times.get(name, nan) for name in programs),
         epoch_s=epoch_s, rollout_s=best["rollout"], train_s=best["train"],
-        train_flops=flops, collect_env_steps=env_steps, peak_gib=peak_memory_gib(jax.devices()[0]),
+        train_flops=flops, collect_env_steps=env_steps,
+        peak_gib=peak_memory_per_device_gib(jax.local_devices()[:devices]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
         xla_step_bytes=xla_bytes, xla_body_once=once[2], hlo_step_bytes=hlo_bytes, hlo_how=hlo_how,
-        sequential_steps=2 * s.H,
+        sequential_steps=2 * s.H, devices=devices, state_bytes=exp.state_bytes(),
     )
     del states
     return figures
@@ -1028,6 +1049,11 @@ def run_trainer(args) -> int:
     if not phases or any(p not in ("rollout", "train") for p in phases):
         raise ValueError(f"--phases: a comma-separated subset of rollout,train; got {args.phases!r}")
     env, cfg = config_from(args)
+    from globex_jax.run import check_divides, resolve_devices
+
+    devices = resolve_devices(args.devices)
+    for count in counts:  # before anything compiles
+        check_divides(count, devices)
     if args.repeats < 1:
         raise ValueError(f"--repeats: a positive integer, got {args.repeats}")
     if args.hbm_gbs is not None and not args.hbm_gbs > 0:
@@ -1049,20 +1075,21 @@ def run_trainer(args) -> int:
     floor_steps = min(s.H, 100)
 
     header = (
-        "| seeds | compile epoch s | compile rollout / train s | init s | epoch s | rollout s | train s "
+        "| seeds | devices | compile epoch s | compile rollout / train s | init s | epoch s | rollout s | train s "
         "| train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
         "| HBM MB/step: XLA / HLO count | HBM GB/s (from) | % of HBM "
         "| rollout ms/seq step | floor ms/step (batch) | rollout / floor "
-        "| collected env steps/s of rollout | peak GiB | projected run |"
+        "| collected env steps/s of rollout | env steps/s per device | state GiB per device "
+        "| peak GiB per device | runs/h (per device) | projected run |"
     )
-    rows = [header, "|" + "---|" * 21]
+    rows = [header, "|" + "---|" * (header.count("|") - 1)]
     shapes, loops = [], []
     print(header, flush=True)
     for count in counts:
         shape = (count, rows_step, widest, widest)
         step_ceiling = matmul_ceiling(shape, prec, dtype)
         shapes.append(f"{count} x [{rows_step}, {widest}] x [{widest}, {widest}]: {step_ceiling / 1e12:.1f} TFLOP/s")
-        f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused, phases)
+        f = bench_trainer(cfg, env, count, args.repeats, once, not args.no_fused, phases, devices)
         achieved = f.train_flops / f.train_s
         step_bytes, source = f.step_bytes
         gbs = step_bytes / f.step_s / 1e9
@@ -1078,7 +1105,7 @@ def run_trainer(args) -> int:
             del floor
         floor_cell = f"{_num(floor_ms, '.3f')} ({count * B})" if floor_env else "n/a"
         row = (
-            f"| {f.seeds} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
+            f"| {f.seeds} | {f.devices} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
             f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.rollout_s:.3f} | {f.train_s:.3f} "
             f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
             f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
@@ -1088,7 +1115,10 @@ def run_trainer(args) -> int:
             f"| {_num(f.rollout_step_ms, '.3f')} "
             f"| {floor_cell} "
             f"| {_num(f.rollout_step_ms / floor_ms, '.2f')} "
-            f"| {f.collect_env_steps / f.rollout_s:,.0f} | {f.peak_gib} | {_hms(f.projected_s)} |"
+            f"| {f.collect_env_steps / f.rollout_s:,.0f} | {f.collect_env_steps / f.rollout_s / f.devices:,.0f} "
+            f"| {f.state_bytes / f.devices / 2**30:.3f} | {f.peak_gib} "
+            f"| {_num(f.runs_per_hour, '.2f')} ({_num(f.runs_per_hour / f.devices, '.2f')}) "
+            f"| {_hms(f.projected_s)} |"
         )
         rows.append(row)
         print(row, flush=True)
@@ -1115,7 +1145,16 @@ def run_trainer(args) -> int:
         "the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
         "beside the run); projected run: init + compile + epochs x "
-        "epoch s; peak GiB: device peak_bytes_in_use of the process so far (n/a on CPU)".format(r=args.repeats),
+        "epoch s; runs/h: seeds x 3600 / (epochs x epoch s), whole runs an hour at the timed epoch's pace, and "
+        "in brackets that over the devices; state GiB per device: the stacked TrainState's bytes over the "
+        "devices (each holds seeds / devices runs); peak GiB per device: the largest device peak_bytes_in_use "
+        "of the process so far (n/a on CPU)".format(r=args.repeats),
+        f"- devices: {devices} local {jax.local_devices()[0].platform} device(s) of "
+        f"{len(jax.local_devices())}; the seeds are sharded along the run axis (`experiments.train --devices`: "
+        "shard_map of the vmapped programs over a 1-D mesh, no communication)"
+        + ("; with several, train s, rollout s and epoch s are the wall time of all devices together, and HBM "
+           "MB/step, HBM GB/s and % of HBM are one device's (its compiled module holds its share of the seeds)"
+           if devices > 1 else ""),
         "- HBM MB/step: one gradient step of all seeds. XLA: the compiled train phase's cost-analysis "
         + ("`bytes accessed` as it is (XLA counts a loop's body once here, inner loops' too, so the figure "
            "is no step's: one step's body, its inner loops once, plus the phase's work outside the step "
@@ -1360,6 +1399,9 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = sub.add_parser("trainer", help="compile time, epoch split, FLOP/s and memory of the compiled trainer")
     run_flags(p, "comma-separated seed counts, each one vmapped program, e.g. 1,5,20")
+    p.add_argument("--devices", default=None, metavar="N|all",
+                   help="shard each seed count over N local devices (or all), as experiments.train --devices "
+                        "does; each count must divide by N. Default 1")
     p.add_argument("--repeats", type=int, default=2, help="timed epochs and phase runs, best kept")
     p.add_argument("--ceiling-size", type=int, default=None,
                    help="N of the N^3 matmul ceiling (default 8192; 1024 on a CPU)")
