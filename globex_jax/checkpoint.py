@@ -14,6 +14,10 @@ without complaint.
 A save copies the state into host memory and returns; the digest and the write then run on one background
 thread while the next epoch runs (on the H100 a synchronous save of the cheetah-vel state took 3.1 s, 6.5% of a
 run). One save is in flight at a time: the next save, and every read, waits for it first.
+
+A state sharded over several devices (`--devices`) is saved the same way: the host copy gathers every shard, so
+the checkpoint holds global arrays with no record of the mesh, and a restore places them with the shardings of
+the target it is given, on however many devices the resuming process uses.
 """
 
 from __future__ import annotations
