@@ -964,7 +964,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
         # counted on the unsharded program: a shard_map's body holds one device's share of the seeds
-        flops = matmul_flops(*phase_programs(tr, placed, exp.hyper, ep0)["train"])
+        flop_fn, flop_args = phase_programs(tr, placed, exp.hyper, ep0)["train"]
+        flops = matmul_flops(flop_fn, *flop_args)
         per = G * n_seeds * 1e9
         xla = [_flops(lowered["train"]) * (G if once[0] else 1), _flops(compiled["train"]) * (G if once[1] else 1)]
         xla = [f"{x / per:.2f}" if x > 0 else "n/a" for x in xla]
@@ -1116,8 +1117,8 @@ def run_trainer(args) -> int:
             f"| {floor_cell} "
             f"| {_num(f.rollout_step_ms / floor_ms, '.2f')} "
             f"| {f.collect_env_steps / f.rollout_s:,.0f} | {f.collect_env_steps / f.rollout_s / f.devices:,.0f} "
-            f"| {f.state_bytes / f.devices / 2**30:.3f} | {f.peak_gib} "
-            f"| {_num(f.runs_per_hour, '.2f')} ({_num(f.runs_per_hour / f.devices, '.2f')}) "
+            f"| {f.state_bytes / f.devices / 2**30:.3g} | {f.peak_gib} "
+            f"| {_num(f.runs_per_hour, ',.2f')} ({_num(f.runs_per_hour / f.devices, ',.2f')}) "
             f"| {_hms(f.projected_s)} |"
         )
         rows.append(row)
