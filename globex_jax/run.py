@@ -256,8 +256,8 @@ class Experiment:
         if self.mesh is None:
             return batched
         P = jax.sharding.PartitionSpec
-        return jax.shard_map(batched, mesh=self.mesh, in_specs=tuple(P(RUNS) if a == 0 else P() for a in in_axes),
-                             out_specs=P(RUNS), check_vma=False)
+        in_specs = tuple(P(RUNS) if a == 0 else P() for a in in_axes)
+        return jax.shard_map(batched, mesh=self.mesh, in_specs=in_specs, out_specs=P(RUNS), check_vma=False)
 
     def _jit(self, fn: Callable, in_axes: tuple, **kw) -> Callable:
         """jit, with the run-axis sharding on the batched arguments and every result when sharded."""
@@ -346,8 +346,9 @@ class Experiment:
             # restored ones committed, and the two lower to different programs with different float results.
             self._compiled = self._epoch.lower(self.placed(states), self.hyper, jnp.int32(0)).compile()
             if self._chain is not None:
-                self._chain_compiled = self._chain.lower(self.placed(states.params), self.placed(states.test_tasks),
-                                                         self.chain_keys, jnp.int32(0)).compile()
+                self._chain_compiled = self._chain.lower(
+                    self.placed(states.params), self.placed(states.test_tasks), self.chain_keys, jnp.int32(0)
+                ).compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 

@@ -6,8 +6,9 @@ cannot be set from inside a process that has imported jax (the test's own). Runs
 - `one`: --devices 1;
 - `four`: --devices 4;
 - `resumed`: --devices 4 stopped after epoch 1, then --resume with --devices 2;
-and the CLI's refusals of device counts. The epoch programs are compiled once per device count (the second
---devices 4 run reads them back from the persistent compilation cache). Prints one JSON object per line.
+and the CLI's refusals of device counts; then `experiments.speed trainer --devices 2`. The epoch programs are
+compiled once per device count (the second --devices 4 run reads them back from the persistent compilation
+cache). Prints one JSON object per line.
 """
 
 from __future__ import annotations
@@ -100,7 +101,28 @@ def main() -> int:
         results["resumed"] = dict(rows=rows(out), stopped_rows=stopped, summary_devices=summary["devices"],
                                   resumed_from=summary["resumed_from_epoch"], resume_note=err.strip())
         emit(results=results, placements={str(k): v for k, v in placements.items()})
+
+    # Last: the speed tool turns the persistent compilation cache off for the rest of the process.
+    from experiments import speed
+
+    speed_args = ["trainer", "--env", "point-robot", "--preset", "tiny", "--no-fused",
+                  "--repeats", "1", "--ceiling-size", "16", "--set", "grad_steps_per_epoch=2", "--devices", "2"]
+    code, err = speed_cli(speed, *speed_args, "--seeds", "3")
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        speed_code, _ = speed_cli(speed, *speed_args, "--seeds", "2")
+    table = [line for line in out.getvalue().splitlines() if line.startswith("| ")]
+    emit(speed=dict(refused=dict(code=code, err=err.strip().splitlines()[-1]), code=speed_code,
+                    header=[c.strip() for c in table[0].strip("|").split("|")],
+                    row=[c.strip() for c in table[1].strip("|").split("|")]))
     return 0
+
+
+def speed_cli(speed, *args: str) -> tuple[int, str]:
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        code = speed.main(list(args))
+    return code, err.getvalue()
 
 
 if __name__ == "__main__":

@@ -85,3 +85,17 @@ def test_device_counts_that_cannot_run_are_refused_before_anything_is_written(de
         assert not r["wrote"], name
     assert "3 runs" in refused["uneven"]["err"] and "--devices 2" in refused["uneven"]["err"]
     assert "--devices 5" in refused["too_many"]["err"] and "4 local cpu devices" in refused["too_many"]["err"]
+
+
+def test_the_speed_tool_reports_per_device(devices_run):
+    res = devices_run["speed"]
+    refused = res["refused"]
+    assert refused["code"] == 2 and "3 runs" in refused["err"] and "--devices 2" in refused["err"]
+    assert res["code"] == 0
+    row = dict(zip(res["header"], res["row"]))
+    assert (row["seeds"], row["devices"]) == ("2", "2")
+    assert float(row["state GiB per device"]) > 0
+    per_device = float(row["env steps/s per device"].replace(",", ""))
+    assert per_device > 0 and row["peak GiB per device"] == "n/a"  # a CPU keeps no peak
+    runs, runs_per_device = row["runs/h (per device)"].replace(",", "").rstrip(")").split(" (")
+    assert float(runs_per_device) == pytest.approx(float(runs) / 2, rel=1e-3)
