@@ -7,6 +7,15 @@ import os
 # The persistent compilation cache lives outside the repo; CI starts with an empty one.
 os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.expanduser("~/.cache/globex-jax/xla"))
 
+# The suite's programs compile with XLA's CPU backend at LLVM optimisation level 0: the same programs, compiled
+# 2-3x faster (a tiny GLOBEX init and first epoch, empty cache, 2-core CPU: 68 s against 178 s), and at test sizes
+# their run time is negligible. Set before jax starts, so that the workers the tests spawn inherit it too.
+# GLOBEX_TEST_XLA_OPT=default keeps XLA's default. The learning test trains in a subprocess at the default
+# level (tests/test_learning.py), where its gates were measured; `make demo` and every benchmark use the default.
+TEST_XLA_FLAG = "--xla_backend_optimization_level=0"
+if os.environ.get("GLOBEX_TEST_XLA_OPT", "0") != "default" and TEST_XLA_FLAG not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " " + TEST_XLA_FLAG).strip()
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 

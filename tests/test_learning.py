@@ -31,7 +31,8 @@ MIN_GAIN = 2.81
 SEED = 1
 
 
-def test_globex_learns_point_robot():
+def measure() -> tuple[float, float]:
+    """(the first evaluation's adapt_return, the mean of the last 5) of the learning run."""
     cfg = make_config("point-robot", "globex", "cpu", LEARN)
     exp = Experiment(cfg, make_specs([SEED], {}))
     states = exp.init_state()
@@ -40,7 +41,27 @@ def test_globex_learns_point_robot():
         states, m = exp.epoch(states, e)
         exp.check_finite(m, e)
         rows.extend(exp.rows(m, e, 0.0))
-    first = rows[0]["adapt_return"]
-    last5 = sum(r["adapt_return"] for r in rows[-5:]) / 5
+    return rows[0]["adapt_return"], sum(r["adapt_return"] for r in rows[-5:]) / 5
+
+
+def test_globex_learns_point_robot():
+    """Trained in a subprocess with XLA's default optimisation level (the suite compiles at level 0,
+    tests/conftest.py), where the gates were measured."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    from tests.conftest import TEST_XLA_FLAG
+
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    env = dict(os.environ, PYTHONPATH=os.pathsep.join([root, os.environ.get("PYTHONPATH", "")]),
+               XLA_FLAGS=os.environ.get("XLA_FLAGS", "").replace(TEST_XLA_FLAG, "").strip())
+    code = ("import json, jax; jax.config.update('jax_default_matmul_precision', 'highest'); "
+            "from tests.test_learning import measure; print(json.dumps(measure()))")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=root, env=env, capture_output=True, text=True,
+                          timeout=1800)
+    assert proc.returncode == 0, proc.stderr[-4000:]
+    first, last5 = json.loads(proc.stdout.strip().splitlines()[-1])
     assert last5 >= THRESHOLD, (first, last5)
     assert last5 >= first + MIN_GAIN, (first, last5)
