@@ -14,6 +14,8 @@ import pytest
 
 from tests.conftest import start_worker, worker_results
 
+pytestmark = pytest.mark.slow  # a 4-device worker: over 3 minutes of compiles on a 2-core CPU (make test-slow)
+
 TOLERANCE = 1e-3  # |adapt_return difference| allowed between device counts (issue 21)
 
 

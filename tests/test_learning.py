@@ -4,8 +4,12 @@ For scale: going straight to the goal scores about -4.5, staying at the origin -
 and the untrained policy about -25.
 """
 
+import pytest
+
 from globex_jax.config import make_config
 from globex_jax.run import Experiment, make_specs
+
+pytestmark = pytest.mark.slow  # 50 epochs of training (make test-slow)
 
 # A small config that trains in a few minutes on a 2-core CPU.
 LEARN = dict(

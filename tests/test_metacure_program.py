@@ -29,6 +29,7 @@ def _expected_env_steps(cfg, env, epochs):
     return initial + epochs * per_epoch
 
 
+@pytest.mark.slow  # five compiled programs each: over a minute on a 2-core CPU (make test-slow)
 @pytest.mark.parametrize("algo", ALGOS)
 def test_epoch_compiles_once_seeds_vmapped_match_solo_and_repeat_exactly(algo):
     cfg, env = tiny_config(algo=algo)
@@ -63,6 +64,7 @@ def test_cli_trains_on_the_point_robot_and_resumes(algo, tmp_path):
     assert os.path.getsize(out / "trajectories.png") > 0
 
 
+@pytest.mark.slow  # two MJX cheetah programs: minutes on a 2-core CPU (make test-slow)
 def test_cheetah_vel_sparse_trains_one_epoch_with_both():
     """MetaCURE's task (SPEC section 5, H = 64) through both algorithms: one tiny epoch each, one exploration
     episode as in MetaCURE's config, in a worker whose MJX compiles run at a lower LLVM optimisation level."""

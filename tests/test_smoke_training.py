@@ -13,6 +13,9 @@ import pytest
 from tests.conftest import SMOKE_ENVS, worker_results
 
 
+pytestmark = pytest.mark.slow  # every MJX robot compiled in two background workers: minutes on a 2-core CPU
+
+
 @pytest.fixture(scope="module")
 def smoke_results(smoke_worker):
     results = {}

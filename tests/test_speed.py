@@ -175,6 +175,7 @@ def test_kernel_source_and_module():
     assert speed.source_module("") == "(unnamed: library kernel)"
 
 
+@pytest.mark.slow  # compiles the trainer tool's programs with the persistent cache off: over a minute
 def test_trainer_tool_writes_no_persistent_cache(tmp_path):
     """`speed trainer` times cold compiles even where JAX_COMPILATION_CACHE_DIR is set: nothing is cached."""
     cache = tmp_path / "cache"
