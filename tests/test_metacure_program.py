@@ -51,6 +51,7 @@ def test_epoch_compiles_once_seeds_vmapped_match_solo_and_repeat_exactly(algo):
                 assert row[k] == v, k
 
 
+@pytest.mark.slow  # two CLI runs of a compiled MetaCURE program each: about 40 s on a 2-core CPU
 @pytest.mark.parametrize("algo", ALGOS)
 def test_cli_trains_on_the_point_robot_and_resumes(algo, tmp_path):
     out = tmp_path / algo
