@@ -184,7 +184,7 @@ def _spawn(args):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.slow  # three training processes: about 40 s on a 2-core CPU
+@pytest.mark.slow  # several training processes on one directory: about 40 s on a 2-core CPU
 def test_one_run_directory_has_one_writer_and_a_dead_writer_s_lock_is_taken_over(tmp_path):
     out = tmp_path / "run"
     # A long run (many short epochs, a checkpoint every 5), so that it is still going while the others start.
