@@ -95,9 +95,9 @@ def calibrate(runs: list[Run], field: str, calib: list[int], seeds: list[int], m
             mine = table[(env, algo)][v]
             for m in metrics:
                 a = _values(mine, seeds, m, f"{env}/{algo} at {field}={v:g}")
+                iv = stats.mean_ci(list(a.values()))
                 row = dict(env=env, algo=algo, value=v, metric=m, seeds=",".join(map(str, seeds)),
-                           epochs=_epochs(mine, seeds), mean_ci=_fmt(stats.mean_ci(list(a.values()))),
-                           mean=stats.mean_ci(list(a.values())).estimate, baseline=baseline,
+                           epochs=_epochs(mine, seeds), mean_ci=_fmt(iv), mean=iv.estimate, baseline=baseline,
                            baseline_value=algos[baseline], difference="", t="", p="", d_z="")
                 if algo != baseline:
                     b = _values(base_runs, seeds, m, f"{env}/{baseline} at {field}={algos[baseline]:g}")
