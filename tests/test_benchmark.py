@@ -49,9 +49,18 @@ def test_the_paper_suite_validates_every_group():
         "point-robot-globex-global-mean": {"sample_global_embedding": False},
         "point-robot-globex-local-mean": {"sample_local_embedding": False},
         "point-robot-globex-both-mean": {"sample_global_embedding": False, "sample_local_embedding": False},
+        "point-robot-globex-local_encoder-gru": {"local_encoder": "gru"},
     }
     assert ablations["point-robot-globex-c_mi"].sweep == {"c_mi": [0.0, 0.05, 0.2]}
-    assert benchmark.vary_fields(suite) == ["local_prior", "sample_global_embedding", "sample_local_embedding"]
+    assert benchmark.vary_fields(suite) == ["local_encoder", "local_prior", "sample_global_embedding",
+                                            "sample_local_embedding"]
+    # MetaCURE's sparse half-cheetah (Fig. 6): the four algorithms at cheetah-vel-sparse's paper preset (MetaCURE's
+    # config), 3 seeds, shortened to 150 epochs evaluated every other one.
+    for algo in ("metacure", "globex-metacure", "globex", "pearl"):
+        g = by_name[f"cheetah-vel-sparse-{algo}"]
+        assert (g.env, g.algo, g.preset, g.seeds, g.sweep) == ("cheetah-vel-sparse", algo, "paper", [0, 1, 2], {})
+        assert g.config == make_config("cheetah-vel-sparse", algo, "paper",
+                                       dict(epochs=150, eval_every=2)).to_dict()
 
 
 GOOD_GROUP = 'name = "g"\nenv = "point-robot"\nalgo = "pearl"\npreset = "tiny"\nseeds = [0]\n'
