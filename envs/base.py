@@ -49,6 +49,12 @@ class MetaEnv(abc.ABC):
     fixed_tasks: bool = False
     # False for envs that never terminate: the rollout then skips the auto-reset branch.
     can_terminate: bool = True
+    # True for envs whose EnvState.info carries a per-step `success` flag (bool []; MetaWorld's): their
+    # evaluation reports success_rate, and no other env's does.
+    has_success: bool = False
+    # XLA debug options (name, value) that the env's programs need on the CPU backend; `compiler_options`
+    # gives them to every jit that compiles an env step.
+    cpu_compiler_options: tuple[tuple[str, Any], ...] = ()
 
     @abc.abstractmethod
     def sample_tasks(self, key: jax.Array, n: int) -> Task:
@@ -77,6 +83,11 @@ class MetaEnv(abc.ABC):
     def task_position(self, state: EnvState) -> jax.Array:
         """A 2-D position used for trajectory plots (the first two obs by default)."""
         return state.obs[:2]
+
+
+def compiler_options(env: MetaEnv) -> dict[str, Any]:
+    """`jax.jit(..., compiler_options=...)` for programs that step `env`, on the default backend."""
+    return dict(env.cpu_compiler_options) if jax.default_backend() == "cpu" else {}
 
 
 def take_task(bank: Task, index: jax.Array) -> Task:

@@ -121,7 +121,7 @@ class MjxEnv(MetaEnv):
 
     def __init__(self, solver: SolverOptions | None = None):
         self.solver = self.default_solver if solver is None else solver
-        self.mj_model = load_mj_model(self.xml, self.solver)
+        self.mj_model = self.load_model(self.solver)
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self.timestep = float(self.mj_model.opt.timestep)
         self.dt = self.timestep * self.n_frames
@@ -132,9 +132,18 @@ class MjxEnv(MetaEnv):
         # fresh data built once: make_data reads model fields with numpy, which a
         # vmapped (per-task) model cannot offer.
         self._data0 = mjx.make_data(self.mjx_model, impl="jax")
-        assert self.mj_model.nu == self.action_size, (self.name, self.mj_model.nu)
+        assert self.mj_model.nu == self.ctrl_size, (self.name, self.mj_model.nu)
 
     # ---- hooks -------------------------------------------------------------
+    def load_model(self, solver: SolverOptions) -> mujoco.MjModel:
+        """The host model the env steps, with `solver` applied (brax's MJCF `xml` by default)."""
+        return load_mj_model(self.xml, solver)
+
+    @property
+    def ctrl_size(self) -> int:
+        """Actuators the action drives through `ctrl` (the action itself, unless an env maps it)."""
+        return self.action_size
+
     def _init_qpos(self, m: mujoco.MjModel) -> np.ndarray:
         return m.qpos0.copy()
 

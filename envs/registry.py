@@ -19,6 +19,11 @@ _ENVS: dict[str, str] = {
     "humanoid-dir": "envs.humanoid:HumanoidDir",
     "hopper-rand-params": "envs.rand_params:HopperRandParams",
     "walker-rand-params": "envs.rand_params:WalkerRandParams",
+    # Meta-World's ML1 tasks; -sparse: MetaCURE's reward, paid only on success
+    "reach": "envs.metaworld:SawyerReach",
+    "reach-sparse": "envs.metaworld:SawyerReachSparse",
+    "reach-wall": "envs.metaworld:SawyerReachWall",
+    "reach-wall-sparse": "envs.metaworld:SawyerReachWallSparse",
 }
 
 
