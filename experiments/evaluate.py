@@ -88,14 +88,16 @@ def evaluate_run_dir(run_dir: str, kind: str, n: int, seed: int, embeddings: boo
     """(the JSON record, the Fig. 4 arrays or None) of every run in run_dir's latest checkpoint."""
     import jax
 
+    from envs.base import compiler_options
     from experiments.checkpointed import restore_run
     from globex_jax.evaluate import summarize
     from globex_jax.networks import gru_head
 
     exp, states, meta = restore_run(run_dir)
     cfg, trainer, env = exp.cfg, exp.trainer, exp.env
-    evaluate = jax.jit(trainer.evaluate)
-    chained = jax.jit(trainer.evaluate_chained) if cfg.eval_belief == "chain" else None
+    opts = compiler_options(env) or None
+    evaluate = jax.jit(trainer.evaluate, compiler_options=opts)
+    chained = jax.jit(trainer.evaluate_chained, compiler_options=opts) if cfg.eval_belief == "chain" else None
     runs, arrays = [], {"zg_mu": [], "zl_mu": [], "param": [], "signal": []}
     names = {}
     for r, spec in enumerate(exp.specs):

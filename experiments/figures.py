@@ -44,13 +44,15 @@ def _colours(groups: list[Group]) -> dict[str, str]:
     return dict(ALGO_COLOURS, **{a: spare[i % len(spare)] for i, a in enumerate(others)})
 
 
-def learning_curves(groups: list[Group], stem: str) -> list[str]:
+def learning_curves(groups: list[Group], stem: str, metric: str = "adapt_return") -> list[str]:
     """Fig. 5: one panel per env, one colour per algorithm; writes stem.png and stem.pdf and returns their paths.
 
     An env's ablation variants are left to their own figures where the env has groups that depart from nothing
-    (the main comparison); otherwise each variant gets a line style.
+    (the main comparison); otherwise each variant gets a line style. With metric success_rate (`success_curves`)
+    the curves are that metric's.
     """
     envs = list(dict.fromkeys(g.env for g in groups))
+    ylabel = "adapt_return (test tasks)" if metric == "adapt_return" else f"{metric} (test tasks)"
     cols = min(3, len(envs))
     rows = math.ceil(len(envs) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(5 * cols, 3.6 * rows), squeeze=False)
@@ -61,19 +63,26 @@ def learning_curves(groups: list[Group], stem: str) -> list[str]:
         for g in [g for g in mine if not g.departs] or mine:
             style = VARIANT_STYLES[styles.setdefault(g.algo, 0) % len(VARIANT_STYLES)]
             styles[g.algo] += 1
-            x, mean, low, high = curve(g)
+            x, mean, low, high = curve(g, metric)
             ax.plot(x, mean, color=colours[g.algo], ls=style, label=f"{g.label} ({len(g.seeds)} seeds)")
             ax.fill_between(x, low, high, color=colours[g.algo], alpha=0.2, lw=0)
         ax.set_title(env)
         ax.set_xlabel("env steps collected for training")
-        ax.set_ylabel("adapt_return (test tasks)")
+        ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
         ax.legend(fontsize=7)
     for ax in list(axes.flat)[len(envs):]:
         ax.set_visible(False)
-    fig.suptitle(f"adapt_return: mean over seeds, {stats.CONFIDENCE:.0%} CI band")
+    fig.suptitle(f"{metric}: mean over seeds, {stats.CONFIDENCE:.0%} CI band")
     fig.tight_layout()
     return _save(fig, stem)
+
+
+def success_curves(groups: list[Group], stem: str) -> list[str]:
+    """Fig. 5's companion for envs with a success flag (MetaWorld): success_rate against env steps, for the
+    groups every row of whose runs has it; nothing (no file) where no group has it."""
+    mine = [g for g in groups if all("success_rate" in row for run in g.runs for row in run.rows)]
+    return learning_curves(mine, stem, "success_rate") if mine else []
 
 
 def _save(fig, stem: str) -> list[str]:

@@ -32,24 +32,27 @@ def _run_label(row: dict, swept: list[str]) -> str:
 
 def learning_curve(rows: list[dict], swept: list[str], path: str, title: str) -> None:
     """adapt_return against env steps, one line per run (seed and swept values); with eval_belief=chain the
-    chained protocol's adapt_return dashed beside it in the same colour."""
+    chained protocol's adapt_return dashed beside it in the same colour. Where the rows have success_rate (envs
+    with a success flag), a second panel shows it the same way."""
     runs: dict[str, list[dict]] = defaultdict(list)
     for row in rows:
         runs[_run_label(row, swept)].append(row)
-    fig, ax = plt.subplots(figsize=(6, 4))
-    for label, rs in runs.items():
-        rs = sorted(rs, key=lambda r: r["epoch"])
-        steps = [r["env_steps"] for r in rs]
-        (line,) = ax.plot(steps, [r["adapt_return"] for r in rs], label=label)
-        if "adapt_return_chain" in rs[0]:
-            ax.plot(steps, [r["adapt_return_chain"] for r in rs], ls="--", color=line.get_color(),
-                    label=f"{label} (chain)")
-    ax.set_xlabel("env steps collected for training")
-    ax.set_ylabel("adapt_return (test tasks)")
-    ax.set_title(title)
-    if len(runs) <= 10:
-        ax.legend(fontsize=7)
-    ax.grid(alpha=0.3)
+    metrics = ["adapt_return"] + ["success_rate"] * ("success_rate" in rows[0])
+    fig, axes = plt.subplots(1, len(metrics), figsize=(6 * len(metrics), 4), squeeze=False)
+    for ax, metric in zip(axes[0], metrics):
+        for label, rs in runs.items():
+            rs = sorted(rs, key=lambda r: r["epoch"])
+            steps = [r["env_steps"] for r in rs]
+            (line,) = ax.plot(steps, [r[metric] for r in rs], label=label)
+            if f"{metric}_chain" in rs[0]:
+                ax.plot(steps, [r[f"{metric}_chain"] for r in rs], ls="--", color=line.get_color(),
+                        label=f"{label} (chain)")
+        ax.set_xlabel("env steps collected for training")
+        ax.set_ylabel(f"{metric} (test tasks)")
+        ax.set_title(title)
+        if len(runs) <= 10:
+            ax.legend(fontsize=7)
+        ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)

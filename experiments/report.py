@@ -13,7 +13,8 @@ Runs (each seed and swept value of each directory) are grouped by env, algorithm
   of each group. Optional per-run statistics (adapt_return_chain, success_rate, ood.json's OOD return) get the
   same columns where every run of a group has them.
 - fig5_curves.png and .pdf (Fig. 5): per env, adapt_return against env steps, the mean over seeds with a 95% CI
-  band, one colour per algorithm.
+  band, one colour per algorithm; fig5_success_rate.png and .pdf the same for success_rate, for the groups whose
+  runs report it (envs with a success flag: MetaWorld), and no file where none does.
 - Fig. 4, for each group whose run directories have an embeddings.npz (`experiments.evaluate --embeddings`):
   fig4_<env>_<group>_tsne (a t-SNE of each run's adapted z_g posterior means over its test tasks, coloured by the
   task parameter) and, where there is a local embedding (GLOBEX), fig4_<env>_<group>_local (each z_l dimension
@@ -268,13 +269,16 @@ def report(args, command: list[str]) -> tuple[list[str], list[str]]:
     except OSError as e:
         raise ReportError(f"out: cannot make the directory {args.out} ({e.strerror})") from None
     drawn = figures.learning_curves(groups, os.path.join(args.out, "fig5_curves"))
+    success = figures.success_curves(groups, os.path.join(args.out, "fig5_success_rate"))
+    drawn += success
     fig4, fig4_notes = figures.embedding_figures(groups, args.out)
     ablations = figures.ablation_figures(groups, args.out)
     drawn += [p for f in fig4 for p in f.paths] + [p for ab in ablations for p in ab.paths]
     md = os.path.join(args.out, "table.md")
     with open(md, "w") as f:
+        success_md = ["- Fig. 5's success_rate (envs with a success flag): `fig5_success_rate.png`"] if success else []
         f.write(table_md(summary, notes + fig4_notes, args.baseline, args.bootstrap_reps, command,
-                         figures_md(args.out, fig4, ablations)))
+                         success_md + figures_md(args.out, fig4, ablations)))
     path = os.path.join(args.out, "table.csv")
     fields, rows = table_rows(summary)
     with open(path, "w", newline="") as f:

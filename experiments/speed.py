@@ -70,7 +70,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-# robot of each env: (brax env name, floor key)
+# robot of each env: brax's env name where brax has the robot, else ours (the floor key either way)
 MJX_ENVS = {
     "cheetah-vel": "halfcheetah",
     "cheetah-dir": "halfcheetah",
@@ -79,7 +79,13 @@ MJX_ENVS = {
     "humanoid-dir": "humanoid",
     "hopper-rand-params": "hopper",
     "walker-rand-params": "walker2d",
+    "reach": "sawyer-reach",
+    "reach-sparse": "sawyer-reach",
+    "reach-wall": "sawyer-reach-wall",
+    "reach-wall-sparse": "sawyer-reach-wall",
 }
+# robots brax has no MJX env of: their rows leave the brax columns empty
+NO_BRAX = {"sawyer-reach", "sawyer-reach-wall"}
 
 
 class Program:
@@ -91,16 +97,17 @@ class Program:
     least `min_sample_s`; `best_ms` keeps the fastest sample per control step.
     """
 
-    def __init__(self, init, step, batch, steps, key, settle=False, min_sample_s=0.2):
+    def __init__(self, init, step, batch, steps, key, settle=False, min_sample_s=0.2, compiler_options=None):
         self.batch, self.steps = batch, steps
         k_init, k_first, self._key = jax.random.split(key, 3)
-        carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init)(k_init)
+        opts = compiler_options or None
+        carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init, compiler_options=opts)(k_init)
 
         def run(carry, key):
             return jax.lax.scan(lambda c, k: (step(c, k), None), carry, jax.random.split(key, steps))[0]
 
         # compiled ahead of time: a timed call cannot compile again
-        self._run = jax.jit(run).lower(carry, self._key).compile()
+        self._run = jax.jit(run, compiler_options=opts).lower(carry, self._key).compile()
         start = time.perf_counter()
         self._carry = jax.block_until_ready(self._run(carry, self._key))  # first execution: allocations
         self._chain = max(1, int(np.ceil(min_sample_s / max(time.perf_counter() - start, 1e-6))))
@@ -131,6 +138,12 @@ def _bank(env, batch: int, key):
     return take_task(bank, jnp.arange(batch) % jax.tree.leaves(bank)[0].shape[0])
 
 
+def compiler_options(env) -> dict:
+    from envs.base import compiler_options as options
+
+    return options(env)
+
+
 def bench_ours(env, batch, steps, key) -> Program:
     # the tasks ride in the carry, unchanged: as constants, 1024 rand-params models would bloat the program
     tasks = _bank(env, batch, key)
@@ -143,7 +156,7 @@ def bench_ours(env, batch, steps, key) -> Program:
         action = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
         return jax.vmap(env.step)(state, action, tasks), tasks
 
-    return Program(init, step, batch, steps, key)
+    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env))
 
 
 def bench_floor(env, batch, steps, key) -> Program:
@@ -157,7 +170,7 @@ def bench_floor(env, batch, steps, key) -> Program:
         ctrl = jax.vmap(env.ctrl)(jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0))
         return jax.vmap(lambda d, c, t: env.physics_step(env.task_model(t), d, c))(data, ctrl, tasks), tasks
 
-    return Program(init, step, batch, steps, key)
+    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env))
 
 
 def bench_brax(name, batch, steps, key) -> tuple[Program, int]:
@@ -269,7 +282,7 @@ def run_envs(args) -> int:
             if not args.no_floor and floor_key not in floors:
                 floors[floor_key] = bench_floor(env, batch, steps, key)
             brax_key = (MJX_ENVS[name], batch)
-            if not args.no_brax and brax_key not in braxes:
+            if not args.no_brax and MJX_ENVS[name] not in NO_BRAX and brax_key not in braxes:
                 braxes[brax_key] = bench_brax(MJX_ENVS[name], batch, steps, key)
             floor, (brax, frames) = floors.get(floor_key), braxes.get(brax_key, (None, 0))
             # interleaved samples, so a change in the machine's load hits all three alike
@@ -946,7 +959,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
 
     def compile_phase(name, fn, *args):
         t = time.perf_counter()
-        lowered[name] = jax.jit(fn, donate_argnums=0).lower(*args)
+        lowered[name] = jax.jit(fn, donate_argnums=0, compiler_options=compiler_options(exp.env) or None).lower(*args)
         c = lowered[name].compile()
         return c, time.perf_counter() - t
 
@@ -1309,7 +1322,7 @@ def run_profile(args) -> int:
     ep0 = jnp.int32(0)  # what speed trainer times: see timed_epoch_kind
     fn, fargs = phase_programs(tr, placed, exp.hyper, ep0)[args.phase]
     t0 = time.perf_counter()
-    lowered = jax.jit(fn).lower(*fargs)
+    lowered = jax.jit(fn, compiler_options=compiler_options(exp.env) or None).lower(*fargs)
     compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     call_args = (states, exp.hyper) if args.phase == "train" else (states, ep0)
@@ -1373,7 +1386,8 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.speed", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("envs", help="MJX env throughput: ours, the raw mjx.step floor and brax's MJX envs")
-    p.add_argument("--envs", default=",".join(MJX_ENVS), help="comma-separated env names")
+    p.add_argument("--envs", default=",".join(n for n, robot in MJX_ENVS.items() if robot not in NO_BRAX),
+                   help="comma-separated env names (default: the robots brax has too; MetaWorld's by name)")
     p.add_argument("--batch-sizes", default="1,64,1024", help="comma-separated batch sizes")
     p.add_argument("--steps", type=int, help="control steps per timed scan (default 100, quick 20)")
     p.add_argument("--repeats", type=int, help="timed samples, best kept (default 5, quick 3)")

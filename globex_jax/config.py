@@ -214,6 +214,9 @@ def traced_values(cls, cfg: Config, overrides: dict[str, float] | None = None) -
 # Presets (SPEC section 6)
 # ---------------------------------------------------------------------------
 
+# Meta-World's ML1 tasks (envs/metaworld.py); -sparse: MetaCURE's reward (paid only on success)
+METAWORLD_ENVS = ("reach", "reach-sparse", "reach-wall", "reach-wall-sparse")
+
 _POINT = dict(
     num_train_tasks=80,
     num_test_tasks=20,
@@ -248,6 +251,15 @@ PAPER: dict[str, dict[str, Any]] = {
         meta_batch=16, exploration_episodes=1, reward_scale=10.0, beta_g=0.01, beta_l=0.01, c_trans=1.0,
         c_mi=0.1,
     ),
+    # MetaWorld (SPEC_METACURE sections 6.2 and 7): MetaCURE's configs for every algorithm, as cheetah-vel-sparse.
+    # MetaCURE's 300 posterior and 300 extra RL steps (RL buffer only) are the posterior_steps of GLOBEX and PEARL;
+    # its initial pi_e data (2 meta-episodes of 3 x 150 steps) their 900 initial prior steps [dev]; 3 exploration
+    # episodes at test. The GLOBEX weights are cheetah-vel's (SPEC_METACURE section 8).
+    **{name: dict(
+        epochs=5000, num_train_tasks=50, num_test_tasks=10, latent_dim=4, initial_steps=900, tasks_per_epoch=5,
+        prior_steps=300, posterior_steps=600, grad_steps_per_epoch=1500, batch_size=64, context_batch=64,
+        meta_batch=16, exploration_episodes=3, reward_scale=1.0, beta_g=0.01, beta_l=0.01, c_trans=1.0, c_mi=0.1,
+    ) for name in METAWORLD_ENVS},
     "cheetah-dir": dict(
         epochs=1000, num_train_tasks=2, num_test_tasks=2, initial_steps=2000, tasks_per_epoch=5,
         prior_steps=1000, posterior_steps=1000, grad_steps_per_epoch=2000, batch_size=256,
@@ -293,6 +305,15 @@ METACURE_PAPER: dict[str, dict[str, Any]] = {
         belief_every=1, belief_every_eval=1, kl_lambda=1e-3, intrinsic_weight=0.2,
     ),
 }
+# MetaWorld: MetaCURE's metaworld-reach*-metacure configs (SPEC_METACURE section 7): no initial pi steps, 2 initial
+# pi_e meta-episodes, pi's 300 prior, 300 posterior and 300 extra steps per draw, the belief refreshed every 15 steps,
+# the LSTM encoder, one one-hot oracle network and next-state prediction in the intrinsic reward.
+for _name in METAWORLD_ENVS:
+    METACURE_PAPER[_name] = dict(
+        initial_steps=0, posterior_steps=300, extra_rl_steps=300, explore_meta_episodes=2,
+        explore_init_meta_episodes=2, belief_every=15, belief_every_eval=15, kl_lambda=0.1, intrinsic_weight=0.2,
+        consider_dynamics=True, encoder="lstm", oracle="one_hot",
+    )
 # The point robots: PAPER's tasks, schedule and reward scale; MetaCURE's sparse-point-robot config for its own
 # settings (its rows per task, 64 = its context length, and kl_lambda 1e-3), 2 exploration episodes as GLOBEX's.
 _METACURE_POINT = dict(batch_size=64, context_batch=64, explore_meta_episodes=2, explore_init_meta_episodes=2,

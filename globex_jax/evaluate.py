@@ -62,9 +62,22 @@ def make_chained_evaluate(agent: Agent):
 
 
 def summarize(results, suffix: str = "") -> dict:
-    """Scalar metrics of SPEC section 7 from evaluate()'s (or chained()'s) per-task results, keys + suffix."""
-    return {
+    """Scalar metrics of SPEC section 7 from evaluate()'s (or chained()'s) per-task results, keys + suffix.
+
+    success_rate (envs with a success flag only): the flag at the end of the adaptation episode, averaged over
+    the test tasks.
+    """
+    out = {
         f"adapt_return{suffix}": jnp.mean(results["adapt_return"]),
         f"adapt_return_std{suffix}": jnp.std(results["adapt_return"]),
         f"explore_return{suffix}": jnp.mean(results["explore_return"]),
     }
+    if "adapt_success" in results:
+        out[f"success_rate{suffix}"] = jnp.mean(results["adapt_success"].astype(jnp.float32))
+    return out
+
+
+def summary_keys(env, suffix: str = "") -> tuple[str, ...]:
+    """The keys `summarize` gives for `env`'s results."""
+    keys = ("adapt_return", "adapt_return_std", "explore_return") + ("success_rate",) * env.has_success
+    return tuple(k + suffix for k in keys)

@@ -104,7 +104,7 @@ def _replace(path: str, text: str) -> None:
 
 _METRIC_KEYS = {
     "adapt_return", "adapt_return_std", "explore_return", "grad_steps", "evictions", "wall_s",
-    "adapt_return_chain", "adapt_return_std_chain", "explore_return_chain",
+    "adapt_return_chain", "adapt_return_std_chain", "explore_return_chain", "success_rate", "success_rate_chain",
     "loss/q", "loss/v", "loss/policy", "loss/transition", "loss/kl_g", "loss/kl_l", "loss/mi", "loss/club",
     # the MetaCURE family's
     "all_episode_return", "r_int", "loss/kl", "loss/q_e", "loss/v_e", "loss/policy_e", "loss/dec_r", "loss/dec_s",

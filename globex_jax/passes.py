@@ -203,6 +203,8 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
                 adapt_position=adapt.position,
                 adapt_valid=adapt.valid,
             ))
+            if env.has_success:  # the success flag at the end of each adaptation episode [T]
+                out[1]["adapt_success"] = adapt.success
         if I:  # pass 1's share then pass 2's: flat episode order, task-major
             (k1, k2), s1, s2 = initial_split(D, P, Q, T, E, N, I), D * P + T * E, D * Q + T
             out += (jax.tree.map(lambda a: jnp.concatenate([a[0, s1: s1 + k1], a[1, s2: s2 + k2]]).reshape(

@@ -26,6 +26,8 @@ class Episode:
     valid: jax.Array  # [H] 1.0 while the episode runs, 0.0 after a termination (evaluation only)
     position: jax.Array  # [H, 2] for trajectory plots
     episode_return: jax.Array  # [] undiscounted, over valid steps
+    # [] bool: the env's success flag at the episode's last valid step; None for envs without one
+    success: jax.Array | None = None
 
 
 class Agent:
@@ -103,6 +105,12 @@ class Agent:
         return jnp.where(deterministic, jnp.tanh(mean), sampled)
 
 
+def final_flag(flags: jax.Array, valid: jax.Array) -> jax.Array:
+    """flags [H] (bool) at the last step where valid [H] (1.0 then 0.0) is set: the episode's end."""
+    last = jnp.maximum(jnp.sum(valid > 0) - 1, 0)
+    return flags[last]
+
+
 def make_episode_fn(agent: Agent, deterministic: bool, auto_reset: bool):
     """episode(params, task, key, zg_mu [L], zg_var [L]) -> Episode, for one unbatched task."""
     episode = episode_fn(agent)
@@ -150,6 +158,7 @@ def episode_fn(agent: Agent):
             )
             valid = 1.0 - done.astype(jnp.float32)
             position = env.task_position(nxt)
+            success = nxt.info["success"] if env.has_success else None
             h_next, zl_next = agent.local_after(params, k_zl, h, ctx)
             if auto_reset is False:
                 new_state, new_zg, new_zl, new_h, new_prev = nxt, zg, zl_next, h_next, ctx
@@ -168,11 +177,12 @@ def episode_fn(agent: Agent):
                 new_prev = pick(jnp.zeros_like(ctx), ctx)
                 new_first = reset.astype(jnp.float32)
                 new_done = done | (term & jnp.logical_not(auto_reset))
-            out = (tr, valid, position)
+            out = (tr, valid, position, success)
             return (new_state, new_zg, new_zl, new_h, new_prev, new_first, new_done, key), out
 
-        _, (trs, valid, position) = jax.lax.scan(step, carry0, None, length=H)
+        _, (trs, valid, position, success) = jax.lax.scan(step, carry0, None, length=H)
         ret = jnp.sum(jnp.where(valid > 0, trs.reward, 0.0))
-        return Episode(transitions=trs, valid=valid, position=position, episode_return=ret)
+        return Episode(transitions=trs, valid=valid, position=position, episode_return=ret,
+                       success=None if success is None else final_flag(success, valid))
 
     return episode

@@ -24,15 +24,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from envs.base import MetaEnv
+from envs.base import MetaEnv, compiler_options
 from envs.registry import make_env
 from globex_jax.algos import algorithm
 from globex_jax.config import TRACED_FIELDS, Config, ConfigError, validate
-from globex_jax.evaluate import summarize
+from globex_jax.evaluate import summarize, summary_keys
 from globex_jax.trainer import TrainState, is_eval_epoch
 
 CHAIN_SUFFIX = "_chain"
-# The metrics of the chained evaluation (eval_belief=chain), beside the epoch's own evaluation's.
+# The metrics of the chained evaluation (eval_belief=chain), beside the epoch's own evaluation's (with
+# success_rate_chain too where the env has a success flag: `summary_keys`).
 CHAIN_KEYS = tuple(k + CHAIN_SUFFIX for k in ("adapt_return", "adapt_return_std", "explore_return"))
 
 
@@ -260,7 +261,9 @@ class Experiment:
         return jax.shard_map(batched, mesh=self.mesh, in_specs=in_specs, out_specs=P(RUNS), check_vma=False)
 
     def _jit(self, fn: Callable, in_axes: tuple, **kw) -> Callable:
-        """jit, with the run-axis sharding on the batched arguments and every result when sharded."""
+        """jit, with the run-axis sharding on the batched arguments and every result when sharded, and the
+        compiler options the env's programs need (`envs.base.compiler_options`)."""
+        kw.setdefault("compiler_options", compiler_options(self.env) or None)
         if self.mesh is None:
             return jax.jit(fn, **kw)
         shardings = tuple(self.runs_sharding if a == 0 else self.replicated for a in in_axes)
@@ -401,8 +404,10 @@ class Experiment:
                 adapt_return_std=float(metrics["adapt_return_std"][r]),
                 explore_return=float(metrics["explore_return"][r]),
             )
+            if self.env.has_success:
+                row["success_rate"] = float(metrics["success_rate"][r])
             if self._chain is not None:
-                row.update({k: float(metrics[k][r]) for k in CHAIN_KEYS})
+                row.update({k: float(metrics[k][r]) for k in summary_keys(self.env, CHAIN_SUFFIX)})
             row.update({k: float(metrics[k][r]) for k in self.algorithm.extra_metrics})
             for name in self.trainer.loss_names():
                 row[f"loss/{name}"] = float(metrics[f"loss/{name}"][r])
@@ -430,5 +435,6 @@ class Experiment:
         one = jax.tree.map(lambda x: x[0], states)
         n = min(n_tasks, self.cfg.num_test_tasks)
         tasks = jax.tree.map(lambda x: x[:n], one.test_tasks)
-        res = jax.jit(self.trainer.evaluate)(one.params, tasks, jax.random.PRNGKey(12345))
+        res = jax.jit(self.trainer.evaluate, compiler_options=compiler_options(self.env) or None)(
+            one.params, tasks, jax.random.PRNGKey(12345))
         return jax.device_get(res), jax.device_get(tasks)

@@ -30,7 +30,7 @@ from globex_jax.distributions import (
     product_of_gaussians,
     tanh_gaussian_sample,
 )
-from globex_jax.evaluate import make_chained_evaluate, make_evaluate, summarize
+from globex_jax.evaluate import make_chained_evaluate, make_evaluate, summarize, summary_keys
 from globex_jax.networks import Networks, gru_head, gru_initial, gru_segments, gru_step
 from globex_jax.passes import Collected, make_passes
 from globex_jax.replay import Buffer, transition_context
@@ -194,7 +194,7 @@ class Trainer:
         args = (state.params, state.train_tasks, state.test_tasks, k_collect, k_eval)
 
         def zeros():  # the summary of a non-evaluation epoch
-            return dict(adapt_return=jnp.zeros(()), adapt_return_std=jnp.zeros(()), explore_return=jnp.zeros(()))
+            return {k: jnp.zeros(()) for k in summary_keys(self.env)}
 
         def evaluate_and_collect(a):
             pending, results = self.passes(*a)

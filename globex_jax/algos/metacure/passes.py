@@ -32,6 +32,7 @@ from envs.base import num_tasks, take_task
 from globex_jax import replay
 from globex_jax.algos.metacure.rollout import exploit_lane_fn, explore_lane_fn
 from globex_jax.config import slots
+from globex_jax.evaluate import summarize as core_summarize
 
 
 @struct.dataclass
@@ -219,14 +220,10 @@ class Rollouts:
             explore_valid=jnp.ones((T, s.E, s.H)),
             adapt_position=ep.position,
             adapt_valid=jnp.ones((T, s.H)),
-        )
+        ) | ({} if ep.success is None else dict(adapt_success=ep.success))
 
 
 def summarize(results) -> dict:
-    """The evaluation's scalar metrics: SPEC section 7's and all_episode_return."""
-    return dict(
-        adapt_return=jnp.mean(results["adapt_return"]),
-        adapt_return_std=jnp.std(results["adapt_return"]),
-        explore_return=jnp.mean(results["explore_return"]),
-        all_episode_return=jnp.mean(results["all_episode_return"]),
-    )
+    """The evaluation's scalar metrics: SPEC section 7's (success_rate where the env has a success flag) and
+    all_episode_return."""
+    return dict(core_summarize(results), all_episode_return=jnp.mean(results["all_episode_return"]))

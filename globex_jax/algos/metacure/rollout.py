@@ -38,6 +38,7 @@ class ExploitLane:
     transitions: Transition  # leaves [H, ...]
     position: jax.Array  # [H, 2]
     episode_return: jax.Array  # []
+    success: jax.Array | None = None  # [] bool: the env's success flag at the last step (None without one)
 
 
 def act(nets, policy_params, key, obs, latent, deterministic):
@@ -125,7 +126,9 @@ def exploit_lane_fn(cfg, env, model, nets):
             return (nxt, pc, prev), (tr, env.task_position(nxt))
 
         carry = (state, model.pi_start(params, k_z, mu, var), jnp.zeros((model.prev_context_size,)))
-        _, (trs, position) = jax.lax.scan(step, carry, (jnp.arange(H), jax.random.split(k_steps, H)))
-        return ExploitLane(transitions=trs, position=position, episode_return=jnp.sum(trs.reward))
+        (last, _, _), (trs, position) = jax.lax.scan(step, carry, (jnp.arange(H), jax.random.split(k_steps, H)))
+        # the lane never ends early (the env cannot terminate): its last step is the episode's end
+        return ExploitLane(transitions=trs, position=position, episode_return=jnp.sum(trs.reward),
+                           success=last.info["success"] if env.has_success else None)
 
     return lane

@@ -177,9 +177,9 @@ class MetaCureTrainer:
             return pending, summarize(results)
 
         def collect_only(a):
-            zero = jnp.zeros(())
-            return self.rollouts.rollout(*a, evaluate=False)[0], dict(
-                adapt_return=zero, adapt_return_std=zero, explore_return=zero, all_episode_return=zero)
+            keys = ("adapt_return", "adapt_return_std", "explore_return", "all_episode_return") + (
+                "success_rate",) * self.env.has_success
+            return self.rollouts.rollout(*a, evaluate=False)[0], {k: jnp.zeros(()) for k in keys}
 
         if self.cfg.eval_every == 1:
             pending, ev = both(args)
