@@ -70,6 +70,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from envs.base import compiler_options
+
 # robot of each env: brax's env name where brax has the robot, else ours (the floor key either way)
 MJX_ENVS = {
     "cheetah-vel": "halfcheetah",
@@ -136,12 +138,6 @@ def _bank(env, batch: int, key):
     # rand-params builds every model on the host, so larger batches reuse 64 of them
     bank = env.fixed_bank() if env.fixed_tasks else env.sample_tasks(key, min(batch, 64))
     return take_task(bank, jnp.arange(batch) % jax.tree.leaves(bank)[0].shape[0])
-
-
-def compiler_options(env) -> dict:
-    from envs.base import compiler_options as options
-
-    return options(env)
 
 
 def bench_ours(env, batch, steps, key) -> Program:

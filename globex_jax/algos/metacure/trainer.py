@@ -38,6 +38,7 @@ from globex_jax.algos.metacure.passes import (
 )
 from globex_jax.config import Config, metacure_loss_names
 from globex_jax.distributions import tanh_gaussian_sample
+from globex_jax.evaluate import summary_keys
 from globex_jax.replay import Buffer, Transition
 from globex_jax.trainer import adam_step, is_eval_epoch
 
@@ -177,8 +178,7 @@ class MetaCureTrainer:
             return pending, summarize(results)
 
         def collect_only(a):
-            keys = ("adapt_return", "adapt_return_std", "explore_return", "all_episode_return") + (
-                "success_rate",) * self.env.has_success
+            keys = summary_keys(self.env) + ("all_episode_return",)  # the keys of summarize's
             return self.rollouts.rollout(*a, evaluate=False)[0], {k: jnp.zeros(()) for k in keys}
 
         if self.cfg.eval_every == 1:
