@@ -63,6 +63,22 @@ def test_the_paper_suite_validates_every_group():
                                        dict(epochs=150, eval_every=2)).to_dict()
 
 
+def test_the_cpu_ablation_suite_is_the_paper_suites_point_robot_ablations_at_the_quick_schedule():
+    suite = benchmark.load_suite(os.path.join(SUITES, "ablations.toml"))
+    paper = {g.name: g for g in benchmark.load_suite(os.path.join(SUITES, "paper.toml")).groups}
+    short = dict(epochs=25, eval_every=1, checkpoint_every=5)
+    main = make_config("point-robot", "globex", "paper").to_dict()
+    assert [g.name for g in suite.groups][0] == "point-robot-globex"
+    assert {g.name for g in suite.groups} == {n for n in paper if n.startswith("point-robot-globex")}
+    for g in suite.groups:
+        p = paper[g.name]
+        assert (g.env, g.algo, g.preset, g.seeds, g.sweep) == ("point-robot", "globex", "cpu", [0, 1, 2], p.sweep)
+        departures = {k: v for k, v in p.config.items() if main[k] != v}
+        assert g.config == make_config("point-robot", "globex", "cpu", {**short, **departures}).to_dict()
+    assert benchmark.vary_fields(suite) == ["local_encoder", "local_prior", "sample_global_embedding",
+                                            "sample_local_embedding"]
+
+
 GOOD_GROUP = 'name = "g"\nenv = "point-robot"\nalgo = "pearl"\npreset = "tiny"\nseeds = [0]\n'
 
 

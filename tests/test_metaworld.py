@@ -29,6 +29,10 @@ from envs.registry import make_env
 
 slow = pytest.mark.slow
 NAMES = ("reach", "reach-sparse", "reach-wall", "reach-wall-sparse")
+# The env that the CLI epoch below trains through the real trainer: reach-wall's model is reach's with the wall
+# added, and the -sparse reward is checked by hand above, so one epoch covers the family's training path.
+# (tests/test_smoke_training.py counts this file as the smoke test of every name in NAMES.)
+CLI_ENV = "reach-wall-sparse"
 NATIVE_NAMES = {"reach": "reach-v3", "reach-wall": "reach-wall-v3"}
 METAWORLD_PYTHON = os.path.join(os.environ.get("METAWORLD_VENV", os.path.expanduser(
     "~/.cache/globex-jax/metaworld-venv")), "bin", "python")
@@ -185,7 +189,7 @@ def workers(request, tmp_path_factory):
     if "test_cli_trains_one_tiny_epoch" in names:
         out = tmp_path_factory.mktemp("reach-cli") / "run"
         # the smallest schedule that still has every phase: one draw, one test task, one exploration episode
-        args = ["-m", "experiments.train", "--env", "reach-sparse", "--algo", "globex", "--preset", "tiny",
+        args = ["-m", "experiments.train", "--env", CLI_ENV, "--algo", "globex", "--preset", "tiny",
                 "--seeds", "0", "--epochs", "1", "--out", str(out), "--quiet", "--no-compile-cache"] + sum(
             (["--set", s] for s in ("num_train_tasks=2", "num_test_tasks=1", "exploration_episodes=1",
                                     "tasks_per_epoch=1", "grad_steps_per_epoch=1")), [])

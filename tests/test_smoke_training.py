@@ -43,5 +43,9 @@ def test_every_registered_mjx_env_is_smoke_trained():
     from envs.mjx_base import MjxEnv
     from envs.registry import env_class, env_names
 
+    from tests.test_metaworld import CLI_ENV, NAMES as METAWORLD_NAMES
+
     mjx_envs = {name for name in env_names() if issubclass(env_class(name), MjxEnv)}
-    assert sorted(SMOKE_ENVS) == sorted(mjx_envs)
+    # MetaWorld's envs train one epoch through the CLI in tests/test_metaworld.py, beside their parity tests
+    assert CLI_ENV in METAWORLD_NAMES and not set(SMOKE_ENVS) & set(METAWORLD_NAMES)
+    assert sorted(set(SMOKE_ENVS) | set(METAWORLD_NAMES)) == sorted(mjx_envs)
