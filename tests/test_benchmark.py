@@ -22,13 +22,13 @@ def test_the_quick_suite_validates_and_fits_its_half_hour():
     assert {(g.env, g.algo) for g in suite.groups} == {(e, a) for e in ("point-robot", "sparse-point-robot")
                                                       for a in ("globex", "pearl")}
     for g in suite.groups:
-        assert (g.preset, g.seeds, g.config["epochs"], g.config["eval_every"]) == ("cpu", [0, 1, 2], 25, 1)
+        assert (g.preset, g.seeds, g.config["epochs"], g.config["eval_every"]) == ("cpu", [0, 1, 2], 16, 1)
         # Only the named schedule departs from the cpu preset.
-        expect = make_config(g.env, g.algo, "cpu", dict(epochs=25, eval_every=1, checkpoint_every=5)).to_dict()
+        expect = make_config(g.env, g.algo, "cpu", dict(epochs=16, eval_every=1, checkpoint_every=4)).to_dict()
         assert g.config == expect
-    # The README's figure: about 4 s an epoch for one seed of the cpu preset, seeds costing about linearly, and
-    # under a minute of init and compile per group.
-    estimate = sum(4.0 * len(g.seeds) * g.config["epochs"] + 60 for g in suite.groups)
+    # Measured alone on the 2-core CPU (BENCHMARKS.md 4.4): about 20 s an epoch for a group's three seeds, and
+    # about a minute of process start, init and compile per group.
+    estimate = sum(20.0 / 3 * len(g.seeds) * g.config["epochs"] + 60 for g in suite.groups)
     assert estimate < 30 * 60
 
 
@@ -66,7 +66,7 @@ def test_the_paper_suite_validates_every_group():
 def test_the_cpu_ablation_suite_is_the_paper_suites_point_robot_ablations_at_the_quick_schedule():
     suite = benchmark.load_suite(os.path.join(SUITES, "ablations.toml"))
     paper = {g.name: g for g in benchmark.load_suite(os.path.join(SUITES, "paper.toml")).groups}
-    short = dict(epochs=25, eval_every=1, checkpoint_every=5)
+    short = dict(epochs=16, eval_every=1, checkpoint_every=4)
     main = make_config("point-robot", "globex", "paper").to_dict()
     assert [g.name for g in suite.groups][0] == "point-robot-globex"
     assert {g.name for g in suite.groups} == {n for n in paper if n.startswith("point-robot-globex")}

@@ -162,3 +162,39 @@ def test_nan_guard_names_the_poisoned_exploration_loss():
     states, metrics = exp.epoch(exp.init_state(), 0)
     with pytest.raises(NonFiniteError, match=r"non-finite loss/q_e at epoch 1 \(gradient step 0 of that epoch\)"):
         exp.check_finite(metrics, 0)
+
+
+@pytest.mark.slow  # two compiled MetaCURE programs: about a minute on a 2-core CPU (make test-slow)
+def test_metacure_skips_evaluation_between_evaluation_epochs_and_trains_the_same():
+    """eval_every=2 for MetaCURE (Fig. 6's suite evaluates every other epoch): the evaluation runs on epochs 2 and
+    3 (the last) of three, its summary is zero on epoch 1, and the training (every loss and counter, and the final
+    state) is that of eval_every=1 bit for bit. The summaries of evaluation epochs agree to float32 reordering (as
+    tests/test_trainer.py's GLOBEX case explains)."""
+    import jax
+
+    from globex_jax.evaluate import summary_keys
+
+    runs = {}
+    for every in (1, 2):
+        cfg, env = tiny_config(algo="metacure", eval_every=every, epochs=3)
+        exp = Experiment(cfg, make_specs([0, 1], {}), env)
+        states, metrics = exp.init_state(), []
+        for e in range(cfg.epochs):
+            states, m = exp.epoch(states, e)
+            metrics.append(m)
+        runs[every] = states, metrics
+    summary = summary_keys(env)
+    (s1, m1), (s2, m2) = runs[1], runs[2]
+    for e, (a, b) in enumerate(zip(m1, m2)):
+        assert set(a) == set(b) and set(summary) <= set(a)
+        evaluated = e in (1, 2)
+        assert not evaluated or np.all(b["adapt_return"] != 0)
+        for k in a:
+            if k not in summary:
+                np.testing.assert_array_equal(b[k], a[k], err_msg=f"epoch {e}: {k}")
+            elif evaluated:
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-5, err_msg=f"epoch {e}: {k}")
+            else:
+                np.testing.assert_array_equal(b[k], np.zeros(2), err_msg=f"epoch {e}: {k}")
+    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
+        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
