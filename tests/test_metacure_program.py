@@ -4,6 +4,7 @@ a resume), cheetah-vel-sparse; and its presets and validation."""
 import json
 import math
 import os
+import re
 
 import numpy as np
 import pytest
@@ -164,12 +165,13 @@ def test_nan_guard_names_the_poisoned_exploration_loss():
         exp.check_finite(metrics, 0)
 
 
-@pytest.mark.slow  # two compiled MetaCURE programs: about a minute on a 2-core CPU (make test-slow)
+@pytest.mark.slow  # two compiled MetaCURE programs: minutes on a 2-core CPU (make test-slow)
 def test_metacure_skips_evaluation_between_evaluation_epochs_and_trains_the_same():
     """eval_every=2 for MetaCURE (Fig. 6's suite evaluates every other epoch): the evaluation runs on epochs 2 and
-    3 (the last) of three, its summary is zero on epoch 1, and the training (every loss and counter, and the final
-    state) is that of eval_every=1 bit for bit. The summaries of evaluation epochs agree to float32 reordering (as
-    tests/test_trainer.py's GLOBEX case explains)."""
+    3 (the last) of three, its summary (all_episode_return too) is zero on epoch 1, and the training is that of
+    eval_every=1: the counters exactly, the losses, the evaluation epochs' summaries and the final state to float32
+    reordering. (Unlike GLOBEX's case in tests/test_trainer.py, which is bit for bit, MetaCURE's losses were seen
+    1 float32 ulp apart from epoch 1 on: the two programs are compiled apart, and XLA may order sums differently.)"""
     import jax
 
     from globex_jax.evaluate import summary_keys
@@ -183,18 +185,31 @@ def test_metacure_skips_evaluation_between_evaluation_epochs_and_trains_the_same
             states, m = exp.epoch(states, e)
             metrics.append(m)
         runs[every] = states, metrics
-    summary = summary_keys(env)
+    summary = summary_keys(env) + ("all_episode_return",)  # the evaluation's keys: MetaCURE's summarize adds one
     (s1, m1), (s2, m2) = runs[1], runs[2]
     for e, (a, b) in enumerate(zip(m1, m2)):
         assert set(a) == set(b) and set(summary) <= set(a)
         evaluated = e in (1, 2)
         assert not evaluated or np.all(b["adapt_return"] != 0)
         for k in a:
-            if k not in summary:
+            if k not in summary and np.issubdtype(np.asarray(a[k]).dtype, np.integer):
                 np.testing.assert_array_equal(b[k], a[k], err_msg=f"epoch {e}: {k}")
+            elif k not in summary:
+                np.testing.assert_allclose(b[k], a[k], rtol=1e-5, atol=1e-6, err_msg=f"epoch {e}: {k}")
             elif evaluated:
                 np.testing.assert_allclose(b[k], a[k], rtol=1e-6, atol=1e-5, err_msg=f"epoch {e}: {k}")
             else:
                 np.testing.assert_array_equal(b[k], np.zeros(2), err_msg=f"epoch {e}: {k}")
-    for x, y in zip(jax.tree.leaves(s1), jax.tree.leaves(s2)):
-        np.testing.assert_array_equal(np.asarray(y), np.asarray(x))
+    # The key projection's bias of SNAIL's attention (Dense_1 of each AttentionBlock) shifts every logit of a
+    # query by q . b, which the softmax ignores: its true gradient is zero, and Adam turns the float32 noise of
+    # that gradient into steps of the learning rate's size. It is the one part of the state left unchecked.
+    key_bias = re.compile(r"AttentionBlock_\d+'\]\['Dense_1'\]\['bias'\]")
+    checked = 0
+    for (path, x), y in zip(jax.tree_util.tree_leaves_with_path(s1), jax.tree.leaves(s2)):
+        name, x, y = jax.tree_util.keystr(path), np.asarray(x), np.asarray(y)
+        if not np.issubdtype(x.dtype, np.inexact):
+            np.testing.assert_array_equal(y, x, err_msg=name)
+        elif not key_bias.search(name):
+            np.testing.assert_allclose(y, x, rtol=1e-4, atol=1e-5, err_msg=name)
+            checked += 1
+    assert checked > 50
