@@ -125,6 +125,23 @@ def smoke_worker(request):
     stop_workers(procs)
 
 
+def runs_at_eval_every(algo: str, epochs: int, everies=(1, 2)) -> dict:
+    """{eval_every: (final states, per-epoch metrics)} of a tiny point-robot run of `algo`, seeds 0 and 1, for each
+    eval_every of `everies`: the pair that the skipped-evaluation tests compare."""
+    from globex_jax.run import Experiment, make_specs
+
+    runs = {}
+    for every in everies:
+        cfg, env = tiny_config(algo=algo, eval_every=every, epochs=epochs)
+        exp = Experiment(cfg, make_specs([0, 1], {}), env)
+        states, metrics = exp.init_state(), []
+        for e in range(cfg.epochs):
+            states, m = exp.epoch(states, e)
+            metrics.append(m)
+        runs[every] = states, metrics
+    return runs
+
+
 def run_epochs(exp, epochs):
     """The metrics rows of `epochs` epochs of `exp` from a fresh state, each epoch checked for non-finite values."""
     states = exp.init_state()

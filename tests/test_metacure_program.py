@@ -13,7 +13,8 @@ from envs.registry import make_env
 from experiments.train import main
 from globex_jax.config import ConfigError, make_config, validate
 from globex_jax.run import Experiment, make_specs
-from tests.conftest import run_epochs, start_worker, stop_workers, tiny_config, worker_results
+from tests.conftest import (run_epochs, runs_at_eval_every, start_worker, stop_workers, tiny_config,
+                            worker_results)
 
 ALGOS = ("metacure", "globex-metacure")
 KEYS = {"epoch", "seed", "env_steps", "grad_steps", "wall_s", "adapt_return", "adapt_return_std", "explore_return",
@@ -176,16 +177,8 @@ def test_metacure_skips_evaluation_between_evaluation_epochs_and_trains_the_same
 
     from globex_jax.evaluate import summary_keys
 
-    runs = {}
-    for every in (1, 2):
-        cfg, env = tiny_config(algo="metacure", eval_every=every, epochs=3)
-        exp = Experiment(cfg, make_specs([0, 1], {}), env)
-        states, metrics = exp.init_state(), []
-        for e in range(cfg.epochs):
-            states, m = exp.epoch(states, e)
-            metrics.append(m)
-        runs[every] = states, metrics
-    summary = summary_keys(env) + ("all_episode_return",)  # the evaluation's keys: MetaCURE's summarize adds one
+    runs = runs_at_eval_every("metacure", epochs=3)
+    summary = summary_keys(make_env("point-robot")) + ("all_episode_return",)  # the evaluation's keys: MetaCURE's summarize adds one
     (s1, m1), (s2, m2) = runs[1], runs[2]
     for e, (a, b) in enumerate(zip(m1, m2)):
         assert set(a) == set(b) and set(summary) <= set(a)

@@ -168,18 +168,9 @@ def test_skipped_evaluation_leaves_the_training_trajectory_unchanged():
     reordered mean of 4 is within a few ulps (rtol 1e-6 is about 8); atol 1e-5, about 1e-6 of the returns'
     size, covers the std, whose rounding scales with the returns rather than with itself.
     """
-    from globex_jax.run import Experiment, make_specs
-    from tests.conftest import tiny_config
+    from tests.conftest import runs_at_eval_every
 
-    runs = {}
-    for every in (1, 2):
-        cfg, env = tiny_config(eval_every=every, epochs=4)
-        exp = Experiment(cfg, make_specs([0, 1], {}), env)
-        states, metrics = exp.init_state(), []
-        for e in range(cfg.epochs):
-            states, m = exp.epoch(states, e)
-            metrics.append(m)
-        runs[every] = states, metrics
+    runs = runs_at_eval_every("globex", epochs=4)
     (s1, m1), (s2, m2) = runs[1], runs[2]
     summary = ("adapt_return", "adapt_return_std", "explore_return")
     for e, (a, b) in enumerate(zip(m1, m2)):
