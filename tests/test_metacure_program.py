@@ -175,10 +175,10 @@ def test_metacure_skips_evaluation_between_evaluation_epochs_and_trains_the_same
     1 float32 ulp apart from epoch 1 on: the two programs are compiled apart, and XLA may order sums differently.)"""
     import jax
 
-    from globex_jax.evaluate import summary_keys
+    from globex_jax.algos.metacure.passes import summary_keys
 
     runs = runs_at_eval_every("metacure", epochs=3)
-    summary = summary_keys(make_env("point-robot")) + ("all_episode_return",)  # the evaluation's keys: MetaCURE's summarize adds one
+    summary = summary_keys(make_env("point-robot"))
     (s1, m1), (s2, m2) = runs[1], runs[2]
     for e, (a, b) in enumerate(zip(m1, m2)):
         assert set(a) == set(b) and set(summary) <= set(a)

@@ -33,6 +33,7 @@ from globex_jax import replay
 from globex_jax.algos.metacure.rollout import exploit_lane_fn, explore_lane_fn
 from globex_jax.config import slots
 from globex_jax.evaluate import summarize as core_summarize
+from globex_jax.evaluate import summary_keys as core_summary_keys
 
 
 @struct.dataclass
@@ -227,3 +228,8 @@ def summarize(results) -> dict:
     """The evaluation's scalar metrics: SPEC section 7's (success_rate where the env has a success flag) and
     all_episode_return."""
     return dict(core_summarize(results), all_episode_return=jnp.mean(results["all_episode_return"]))
+
+
+def summary_keys(env) -> tuple[str, ...]:
+    """The keys `summarize` gives for `env`'s results."""
+    return core_summary_keys(env) + ("all_episode_return",)

@@ -35,10 +35,10 @@ from globex_jax.algos.metacure.passes import (
     sample_paths,
     sizes_for,
     summarize,
+    summary_keys,
 )
 from globex_jax.config import Config, metacure_loss_names
 from globex_jax.distributions import tanh_gaussian_sample
-from globex_jax.evaluate import summary_keys
 from globex_jax.replay import Buffer, Transition
 from globex_jax.trainer import adam_step, is_eval_epoch
 
@@ -178,8 +178,7 @@ class MetaCureTrainer:
             return pending, summarize(results)
 
         def collect_only(a):
-            keys = summary_keys(self.env) + ("all_episode_return",)  # the keys of summarize's
-            return self.rollouts.rollout(*a, evaluate=False)[0], {k: jnp.zeros(()) for k in keys}
+            return self.rollouts.rollout(*a, evaluate=False)[0], {k: jnp.zeros(()) for k in summary_keys(self.env)}
 
         if self.cfg.eval_every == 1:
             pending, ev = both(args)
