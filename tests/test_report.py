@@ -406,3 +406,99 @@ def test_seeds_keeps_only_the_named_seeds(tiny_runs, tmp_path, capsys):
         assert run_report([whole], tmp_path / "c", "--seeds", bad) == 2
         err = capsys.readouterr().err.strip()
         assert len(err.splitlines()) == 1 and err.startswith(f"error: {message}"), err
+
+
+# ---- experiments.parity: a setting against its reference, paired over seeds ----------------------------------
+
+
+def parity_pair(tiny_runs, tmp_path, base_values, new_values, new_config=None, name="p"):
+    """The GLOBEX tiny run twice: matmul_precision=highest with adapt_return base_values[seed] at every epoch, and
+    high with new_values[seed] (either may be a function of (seed, epoch))."""
+    def value(v):
+        return (lambda r: {"adapt_return": v(r["seed"], r["epoch"]) if callable(v) else v[r["seed"]]})
+
+    base = copy_run(tiny_runs["globex"], str(tmp_path / f"{name}-base"), config={"matmul_precision": "highest"},
+                    row_extra=value(base_values))
+    new = copy_run(tiny_runs["globex"], str(tmp_path / f"{name}-new"),
+                   config=dict({"matmul_precision": "high"}, **(new_config or {})), row_extra=value(new_values))
+    return base, new
+
+
+def run_parity(base, new, *extra) -> int:
+    from experiments import parity
+
+    return parity.main([str(base), str(new), "--field", "matmul_precision", *extra])
+
+
+def test_parity_by_hand_passes_within_the_margin(tiny_runs, tmp_path, capsys):
+    # d = new - base = (-0.5, -0.1): mean -0.3, sd 0.2 sqrt(2), t = -0.3 / (0.2) = -1.5 on 1 degree of freedom.
+    base, new = parity_pair(tiny_runs, tmp_path, {0: -10.0, 1: -12.0}, {0: -10.5, 1: -12.1})
+    assert run_parity(base, new, "--out", str(tmp_path / "out")) == 0
+    r = json.load(open(tmp_path / "out" / "parity.json"))
+    assert r["seeds"] == [0, 1] and r["epoch"] == EPOCHS
+    assert r["base"] == pytest.approx([-10, -12]) and r["new"] == pytest.approx([-10.5, -12.1])
+    assert r["mean_difference"] == pytest.approx(-0.3)
+    assert r["t"] == pytest.approx(-1.5)
+    assert r["p"] == pytest.approx(t_sf_df1(1.5))  # P(T < -1.5) = P(T > 1.5), about 0.187
+    half = math.tan(math.pi * (0.975 - 0.5)) * 0.2 * math.sqrt(2) / math.sqrt(2)  # t_{0.975, 1} = tan(0.475 pi)
+    assert r["difference_ci"] == pytest.approx([-0.3 - half, -0.3 + half])
+    assert r["margin_floor"] == pytest.approx(-0.05 * 11)
+    assert r["setting"] == {"base": {"matmul_precision": "highest"}, "new": {"matmul_precision": "high"}}
+    assert r["verdict"] == "not detectably worse"
+    md = (tmp_path / "out" / "parity.md").read_text()
+    assert "| 0 | -10.00 | -10.50 | -0.50 |" in md and "not detectably worse" in md
+    assert md in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("new_values, fails", [
+    ({0: -10.3, 1: -12.31}, "test"),  # d = (-0.3, -0.31): within the margin, but t = -61, p = 0.005
+    ({0: -12.0, 1: -11.6}, "margin"),  # d = (-2, +0.4): t = -0.667, p = 0.31, but the mean -0.8 < -0.55
+])
+def test_parity_fails_on_the_test_or_on_the_margin(tiny_runs, tmp_path, new_values, fails):
+    from experiments import parity
+
+    base, new = parity_pair(tiny_runs, tmp_path, {0: -10.0, 1: -12.0}, new_values)
+    assert run_parity(base, new) == 1
+    r = parity.parity(base, new, ["matmul_precision"])
+    assert r["verdict"] == "worse"
+    assert (r["test_passes"], r["margin_passes"]) == ((False, True) if fails == "test" else (True, False))
+    if fails == "margin":
+        assert r["p"] == pytest.approx(t_sf_df1(0.8 / (2.4 / 2)))
+
+
+def test_parity_cuts_both_sides_at_epochs(tiny_runs, tmp_path):
+    from experiments import parity
+
+    # The new side collapses at the last epoch only: compared at epoch EPOCHS - 1, it is not worse.
+    base, new = parity_pair(tiny_runs, tmp_path, {0: -10.0, 1: -12.0},
+                            lambda s, e: -100.0 if e == EPOCHS else -10.0 - 2 * s, new_config={"epochs": 99})
+    assert parity.parity(base, new, ["matmul_precision"], epochs=EPOCHS - 1)["verdict"] == "not detectably worse"
+    assert parity.parity(base, new, ["matmul_precision"], epochs=EPOCHS)["verdict"] == "worse"
+
+
+@pytest.mark.parametrize("case, message", [
+    ("other-field", "beta_g: "),
+    ("epochs-field", "epochs: "),
+    ("same", "field: "),
+    ("seeds", "seeds: "),
+    ("too-few", "epochs: "),
+    ("beyond", "epochs: asked for epoch"),
+])
+def test_parity_bad_input_is_one_line_and_exit_2(tiny_runs, tmp_path, capsys, case, message):
+    values = {0: -10.0, 1: -12.0}
+    extra = []
+    if case == "other-field":
+        base, new = parity_pair(tiny_runs, tmp_path, values, values, new_config={"beta_g": 7.0})
+    elif case == "epochs-field":
+        base, new = parity_pair(tiny_runs, tmp_path, values, values, new_config={"epochs": 99})
+    elif case == "same":
+        base, new = parity_pair(tiny_runs, tmp_path, values, values, new_config={"matmul_precision": "highest"})
+    elif case == "seeds":
+        base, _ = parity_pair(tiny_runs, tmp_path, values, values)
+        new = copy_run(tiny_runs["globex"], str(tmp_path / "one"), seeds={0}, config={"matmul_precision": "high"})
+    else:
+        base, new = parity_pair(tiny_runs, tmp_path, values, values)
+        extra = ["--epochs", "5" if case == "too-few" else str(EPOCHS + 1)]
+    assert run_parity(base, new, *extra) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and err.startswith(f"error: {message}"), err
