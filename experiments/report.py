@@ -1,7 +1,7 @@
 """Results tables and figures from run directories, with statistics over seeds.
 
     python -m experiments.report RUN_DIR... --out results/NAME [--baseline pearl] [--vary FIELD,...]
-        [--seeds S,S,...] [--allow-commit-mismatch] [--bootstrap-reps N]
+        [--seeds S,S,...] [--epochs N] [--allow-commit-mismatch] [--bootstrap-reps N]
 
 Runs (each seed and swept value of each directory) are grouped by env, algorithm, preset and variant fields
 (the swept fields and those named by --vary); the seeds of a group may come from several directories. Writes to
@@ -40,7 +40,8 @@ import os
 import sys
 
 from experiments import stats
-from experiments.rundirs import ROW_METRICS, RUN_FILE_METRICS, Group, ReportError, _show, group_runs, load_run_dir
+from experiments.rundirs import (ROW_METRICS, RUN_FILE_METRICS, Group, ReportError, _show, cut_at_epoch, group_runs,
+                                 load_run_dir)
 
 METRIC_TITLES = {
     "adapt_return": "adapt_return",
@@ -238,6 +239,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="only these seeds of the run directories (e.g. the compared seeds of a calibration grid)")
     p.add_argument("--allow-commit-mismatch", action="store_true",
                    help="merge the seeds of runs made at different git commits")
+    p.add_argument("--epochs", type=int, default=None, metavar="N",
+                   help="every run as it stood at epoch N (its rows up to N), so that groups that ran for different "
+                        "lengths compare at one epoch; Fig. 4 and ood.json, made at a run's end, are left out")
     p.add_argument("--bootstrap-reps", type=int, default=stats.BOOTSTRAP_REPS,
                    help=f"resamples of the IQM's bootstrap interval; default {stats.BOOTSTRAP_REPS}")
     return p
@@ -261,9 +265,13 @@ def report(args, command: list[str]) -> tuple[list[str], list[str]]:
         runs = [r for r in runs if r.seed in keep]
         if not runs:
             raise ReportError(f"seeds: no run of {', '.join(args.run_dirs)} has seed {args.seeds}")
+    cut_notes: list[str] = []
+    if args.epochs is not None:
+        runs, cut_notes = cut_at_epoch(runs, args.epochs)
     vary = [f.strip() for item in args.vary for f in item.split(",") if f.strip()]
     groups = group_runs(runs, vary, args.allow_commit_mismatch)
     summary, notes = summarize(groups, args.baseline, args.bootstrap_reps)
+    notes = cut_notes + notes
     try:
         os.makedirs(args.out, exist_ok=True)
     except OSError as e:
@@ -271,7 +279,10 @@ def report(args, command: list[str]) -> tuple[list[str], list[str]]:
     drawn = figures.learning_curves(groups, os.path.join(args.out, "fig5_curves"))
     success = figures.success_curves(groups, os.path.join(args.out, "fig5_success_rate"))
     drawn += success
-    fig4, fig4_notes = figures.embedding_figures(groups, args.out)
+    if args.epochs is None:
+        fig4, fig4_notes = figures.embedding_figures(groups, args.out)
+    else:
+        fig4, fig4_notes = [], [f"no Fig. 4: cut at epoch {args.epochs}, and the embeddings are of the runs' end"]
     ablations = figures.ablation_figures(groups, args.out)
     drawn += [p for f in fig4 for p in f.paths] + [p for ab in ablations for p in ab.paths]
     md = os.path.join(args.out, "table.md")

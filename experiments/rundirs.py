@@ -151,6 +151,26 @@ def _runs(run_dir: str, record: dict, rows: list[dict]) -> list[Run]:
     return runs
 
 
+def cut_at_epoch(runs: list[Run], epoch: int) -> tuple[list[Run], list[str]]:
+    """Every run as it stood at `epoch`: its metrics rows up to that epoch and their final performance. The
+    per-run files (ood.json), measured at a run's end, are left out, with a note; a run that ends before `epoch`
+    is refused."""
+    if epoch < 1:
+        raise ReportError(f"epochs: must be positive, got {epoch}")
+    out, dropped = [], set()
+    for run in runs:
+        if run.rows[-1]["epoch"] < epoch:
+            raise ReportError(f"epochs: {run.where()} ends at epoch {run.rows[-1]['epoch']}, before epoch {epoch}; "
+                              "resume it (train --resume) or cut at an earlier epoch")
+        rows = [r for r in run.rows if r["epoch"] <= epoch]
+        scalars = {m: final_performance([r[m] for r in rows]) for m in ROW_METRICS if all(m in r for r in rows)}
+        dropped |= set(run.scalars) - set(ROW_METRICS)
+        out.append(dataclasses.replace(run, rows=rows, scalars=scalars))
+    notes = [f"cut at epoch {epoch}: {', '.join(sorted(dropped))} (measured at the runs' end) left out"] if dropped \
+        else []
+    return out, notes
+
+
 @dataclasses.dataclass
 class Group:
     """Runs that differ only in their seed."""

@@ -502,3 +502,28 @@ def test_parity_bad_input_is_one_line_and_exit_2(tiny_runs, tmp_path, capsys, ca
     assert run_parity(base, new, *extra) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and err.startswith(f"error: {message}"), err
+
+
+def test_epochs_cuts_every_run_and_equals_a_report_of_the_truncated_rows(tiny_runs, tmp_path, capsys):
+    cut = EPOCHS - 2
+    truncated = {}
+    for algo, src in tiny_runs.items():
+        d = copy_run(src, str(tmp_path / f"t-{algo}"))
+        rows = [r for r in rows_of(d) if r["epoch"] <= cut]
+        open(os.path.join(d, "metrics.jsonl"), "w").writelines(json.dumps(r) + "\n" for r in rows)
+        truncated[algo] = d
+    # The PEARL side also ran 3 epochs longer (a group ahead of the other): the cut aligns it.
+    longer = copy_run(tiny_runs["pearl"], str(tmp_path / "longer"),
+                      row_extra=lambda r: {"adapt_return": r["adapt_return"] + (1000.0 if r["epoch"] > cut else 0)})
+    assert run_report([tiny_runs["globex"], longer], tmp_path / "a", "--epochs", str(cut)) == 0
+    assert run_report(list(truncated.values()), tmp_path / "b") == 0
+    drop = ("run_dirs", "dirs")
+    a = [{k: v for k, v in r.items() if k not in drop} for r in read_csv(tmp_path / "a" / "table.csv")]
+    b = [{k: v for k, v in r.items() if k not in drop} for r in read_csv(tmp_path / "b" / "table.csv")]
+    assert a == b and all(r["epochs"] == str(cut) for r in a)
+    assert float(a[0]["adapt_return_mean"]) == pytest.approx(
+        np.mean(list(final_by_seed(truncated[a[0]["algo"]]).values())))
+    assert "no Fig. 4: cut at epoch" in (tmp_path / "a" / "table.md").read_text()
+    assert run_report([tiny_runs["globex"]], tmp_path / "c", "--epochs", str(EPOCHS + 1)) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.startswith("error: epochs: ") and f"ends at epoch {EPOCHS}, before epoch {EPOCHS + 1}" in err, err
