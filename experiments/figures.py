@@ -12,6 +12,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.ticker  # noqa: E402
 import numpy as np  # noqa: E402
 
 from experiments import stats  # noqa: E402
@@ -40,7 +41,9 @@ def curve(group: Group, metric: str = "adapt_return") -> tuple[np.ndarray, np.nd
 
 def _colours(groups: list[Group]) -> dict[str, str]:
     others = [a for a in dict.fromkeys(g.algo for g in groups) if a not in ALGO_COLOURS]
-    spare = [c for c in plt.rcParams["axes.prop_cycle"].by_key()["color"] if c not in ALGO_COLOURS.values()]
+    # The cycle's colours are hex strings and ALGO_COLOURS' are names: compare them as hex.
+    taken = {matplotlib.colors.to_hex(c) for c in ALGO_COLOURS.values()}
+    spare = [c for c in plt.rcParams["axes.prop_cycle"].by_key()["color"] if matplotlib.colors.to_hex(c) not in taken]
     return dict(ALGO_COLOURS, **{a: spare[i % len(spare)] for i, a in enumerate(others)})
 
 
@@ -67,6 +70,7 @@ def learning_curves(groups: list[Group], stem: str, metric: str = "adapt_return"
             ax.plot(x, mean, color=colours[g.algo], ls=style, label=f"{g.label} ({len(g.seeds)} seeds)")
             ax.fill_between(x, low, high, color=colours[g.algo], alpha=0.2, lw=0)
         ax.set_title(env)
+        ax.xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())
         ax.set_xlabel("env steps collected for training")
         ax.set_ylabel(ylabel)
         ax.grid(alpha=0.3)
@@ -465,6 +469,7 @@ def draw_ablation(ab: Ablation, stem: str) -> list[Bar]:
         ax.fill_between(x, low, high, color=colour, alpha=0.2, lw=0)
         per_seed = g.scalar("adapt_return")
         finals.append(([per_seed[s] for s in g.seeds], stats.mean_ci([per_seed[s] for s in g.seeds])))
+    ax.xaxis.set_major_formatter(matplotlib.ticker.EngFormatter())
     ax.set_xlabel("env steps collected for training")
     ax.set_ylabel("adapt_return (test tasks)")
     ax.grid(alpha=0.3)

@@ -527,3 +527,16 @@ def test_epochs_cuts_every_run_and_equals_a_report_of_the_truncated_rows(tiny_ru
     assert run_report([tiny_runs["globex"]], tmp_path / "c", "--epochs", str(EPOCHS + 1)) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: epochs: ") and f"ends at epoch {EPOCHS}, before epoch {EPOCHS + 1}" in err, err
+
+
+def test_every_algorithm_gets_its_own_colour():
+    import matplotlib.colors
+
+    from experiments import figures
+    from experiments.rundirs import Group
+
+    groups = [Group("cheetah-vel-sparse", a, "paper", (), []) for a in ("globex", "globex-metacure", "metacure",
+                                                                         "pearl")]
+    colours = figures._colours(groups)
+    assert len({matplotlib.colors.to_hex(colours[g.algo]) for g in groups}) == 4
+    assert colours["globex"] == figures.ALGO_COLOURS["globex"] and colours["pearl"] == figures.ALGO_COLOURS["pearl"]
