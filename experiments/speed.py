@@ -25,7 +25,8 @@ epoch's evaluation on an evaluation epoch, two passes of one batch of episodes;
 (an evaluation epoch only with eval_every 1: the note says which); training steps per
 second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
 (`matmul_flops`: every dot_general after dead-code elimination, the same on
-every backend; XLA's cost analysis is printed beside it, but on a GPU it
+every backend; a while loop of dynamic trip count, MetaCURE's per-task oracle
+rounds, counted one trip a step, a lower bound that the notes name; XLA's cost analysis is printed beside it, but on a GPU it
 misses the library and Triton matmuls, and of a lowered module it can be
 empty), against two matmul ceilings measured in
 the same process at the run's matmul_precision and compute_dtype (bfloat16
@@ -44,7 +45,8 @@ excluded; slices and in-place updates count the part they touch; inner loops
 times their trip counts); both are printed and the table names the one used
 (XLA's came back empty on the GPU, and on the CPU it counts a loop's body once).
 Then the rollout's ms per sequential control step (rollout s over its 2 x H
-steps: two passes of an episode scan, globex_jax/passes.py) against the raw
+steps: two passes of an episode scan, globex_jax/passes.py; MetaCURE's family:
+pi_e's meta-episode of E x H steps, then pi's H, `rollout_figures`) against the raw
 mjx.step floor (`bench_floor`, as in `speed envs`) at the rollout's batch:
 seeds x B episodes side by side in a pass (`passes.layout`), and their ratio
 (n/a for the pure-JAX point robots; `--no-floor` skips it); env steps collected
@@ -375,11 +377,14 @@ def _dot_flops(eqn) -> float:
     return 2.0 * float(np.prod(lhs)) * float(np.prod(rhs_free))
 
 
-def _jaxpr_matmul_flops(jaxpr) -> float:
+def _jaxpr_matmul_flops(jaxpr, while_trips: float | None = None, loops: list | None = None) -> float:
     """Matmul flops of a (closed) jaxpr: every dot_general, 2 x batch x M x K x N, into every
     sub-jaxpr (jit, grad's transposes, custom_jvp/vjp), scan bodies times their length,
-    the largest branch of a cond. A while loop's trip count is unknown: raises."""
+    the largest branch of a cond. A while loop's trip count is not in the jaxpr (a fori_loop of static
+    bounds is a scan): one with matmuls raises where while_trips is None, else counts its body and condition
+    while_trips times, and is appended to `loops`."""
     jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
+    count = lambda j: _jaxpr_matmul_flops(j, while_trips, loops)  # noqa: E731
     total = 0.0
     for eqn in jaxpr.eqns:
         name = eqn.primitive.name
@@ -387,24 +392,32 @@ def _jaxpr_matmul_flops(jaxpr) -> float:
             total += _dot_flops(eqn)
             continue
         if name == "while":
-            inner = _jaxpr_matmul_flops(eqn.params["body_jaxpr"]) + _jaxpr_matmul_flops(eqn.params["cond_jaxpr"])
+            inner = count(eqn.params["body_jaxpr"]) + count(eqn.params["cond_jaxpr"])
+            if inner and while_trips is None:
+                raise ValueError("matmul flop count: a while loop with matmuls has no static trip count "
+                                 "(while_trips= counts it at a stated number of trips)")
             if inner:
-                raise ValueError("matmul flop count: a while loop with matmuls has no static trip count")
+                total += inner * while_trips
+                if loops is not None:
+                    loops.append(inner)
             continue
         if name == "cond":
-            total += max(_jaxpr_matmul_flops(b) for b in eqn.params["branches"])
+            total += max(count(b) for b in eqn.params["branches"])
             continue
         subs = [v for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(getattr(v, "jaxpr", None), "eqns")]
-        inner = sum(_jaxpr_matmul_flops(v) for v in subs)
+        inner = sum(count(v) for v in subs)
         total += inner * (eqn.params["length"] if name == "scan" else 1)
     return total
 
 
-def matmul_flops(fn, *args) -> float:
+def matmul_flops(fn, *args, while_trips: float | None = None, loops: list | None = None) -> float:
     """Matmul flops of one call of fn(*args), counted on its jaxpr: the same on every backend.
 
     XLA's cost analysis is not: on a GPU the compiled program's matmuls are library calls and
     Triton fusions that it does not count in full, and a lowered module's analysis can be empty.
+    A while loop of dynamic trip count (MetaCURE's per-task oracle rounds) raises, unless while_trips
+    says how many trips to count; each such loop met (inside a scan, once per loop in the jaxpr) is
+    appended to `loops` as its matmul flops per trip.
     """
     closed = jax.make_jaxpr(fn)(*args)
     jaxpr = closed.jaxpr
@@ -414,7 +427,7 @@ def matmul_flops(fn, *args) -> float:
         jaxpr, _ = pe.dce_jaxpr(jaxpr, [True] * len(jaxpr.outvars))
     except (ImportError, AttributeError, TypeError):
         pass
-    return _jaxpr_matmul_flops(jaxpr)
+    return _jaxpr_matmul_flops(jaxpr, while_trips, loops)
 
 
 # ------------------------------------------------------------------ HBM bytes of an optimised HLO module
@@ -821,6 +834,7 @@ class TrainerFigures:
     xla_body_once: bool = False  # XLA counts a loop's body once: its figure is no step's (see step_bytes)
     hlo_step_bytes: float = float("nan")  # the same, counted on the optimised HLO (HloBytes.step_bytes)
     hlo_how: str = ""  # which loop the HLO count took as the step
+    flops_how: str = ""  # where the matmul count is a lower bound: the while loops of dynamic trip count
     sequential_steps: int = 0  # the rollout's sequential env steps: 2 passes x H
     devices: int = 1  # the seeds are sharded over this many local devices (Experiment(devices=...))
     state_bytes: int = 0  # the stacked TrainState of all seeds (each device holds 1 / devices of it)
@@ -888,16 +902,28 @@ def timed_epoch_kind(cfg) -> str:
             "evaluation episodes)")
 
 
-def rollout_batch(cfg, sizes) -> int:
-    """B of `passes.layout`: the episodes side by side in each of the timed rollout's two passes, for one
-    seed (the next epoch's collection, beside the evaluation's episodes on an evaluation epoch:
-    timed_epoch_kind)."""
+def rollout_figures(cfg, sizes) -> tuple[int, int, int, str]:
+    """Of the timed rollout of one seed (the next epoch's collection, beside the evaluation's episodes on an
+    evaluation epoch: timed_epoch_kind): (env steps the collection gathers, sequential control steps, B: the
+    most episodes side by side in one of its passes, the collection's slots in words).
+
+    GLOBEX and PEARL: two passes of one episode (H steps) over `passes.layout`'s B lanes. MetaCURE's family:
+    pi_e's meta-episodes of E episodes in a row (D x X of them, beside the T test tasks' exploration), then
+    pi's D x (P + Q + R) episodes (beside the T adaptation episodes)."""
+    from globex_jax.algos.metacure import passes as mc_passes
     from globex_jax.passes import layout
     from globex_jax.trainer import is_eval_epoch
 
     T = cfg.num_test_tasks if bool(is_eval_epoch(0, cfg)) else 0
     D, E = cfg.tasks_per_epoch, cfg.exploration_episodes
-    return layout(D, sizes.prior_slots, sizes.posterior_slots, T, E)[0]
+    if isinstance(sizes, mc_passes.Sizes):
+        S = sizes.P + sizes.Q + sizes.R
+        words = (f"{D} x ({sizes.X} pi_e meta-episodes of {sizes.E} episodes + {sizes.P} + {sizes.Q} + {sizes.R} "
+                 f"pi episodes) of {sizes.H} steps")
+        return D * (sizes.X * sizes.E + S) * sizes.H, (sizes.E + 1) * sizes.H, max(D * sizes.X, D * S) + T, words
+    words = f"{D} x ({sizes.prior_slots} + {sizes.posterior_slots}) slots of {sizes.H} steps"
+    B = layout(D, sizes.prior_slots, sizes.posterior_slots, T, E)[0]
+    return D * (sizes.prior_slots + sizes.posterior_slots) * sizes.H, 2 * sizes.H, B, words
 
 
 def config_from(args):
@@ -969,13 +995,19 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     # are printed beside it: of the lowered module (empty on a GPU with jax 0.11) and of the compiled
     # program (on a GPU it misses the library and Triton matmuls).
     flops = xla_bytes = hlo_bytes = nan
-    hlo_how = ""
+    hlo_how = flops_how = ""
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
         # counted on the unsharded program: a shard_map's body holds one device's share of the seeds
         flop_fn, flop_args = phase_programs(tr, placed, exp.hyper, ep0)["train"]
-        flops = matmul_flops(flop_fn, *flop_args)
+        loops: list = []
+        flops = matmul_flops(flop_fn, *flop_args, while_trips=1, loops=loops)
         per = G * n_seeds * 1e9
+        if loops:  # MetaCURE's per-task oracle rounds: as many as a task's largest multiplicity in the batch
+            flops_how = (f"{len(loops)} while loop(s) of dynamic trip count (MetaCURE's per-task oracle rounds) "
+                         f"counted one trip a step, {sum(loops) / per:.4f} GFLOP per step and seed a trip: "
+                         "GFLOP/step is a lower bound")
+            _progress(f"train phase matmuls: {flops_how}")
         xla = [_flops(lowered["train"]) * (G if once[0] else 1), _flops(compiled["train"]) * (G if once[1] else 1)]
         xla = [f"{x / per:.2f}" if x > 0 else "n/a" for x in xla]
         _progress(f"train phase GFLOP per step and seed: {flops / per:.2f} in matmuls (jaxpr); XLA's cost "
@@ -1010,7 +1042,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     if not fused:
         epoch_s = best["rollout"] + best["train"]
     s = tr.sizes
-    env_steps = n_seeds * cfg.tasks_per_epoch * (s.prior_slots + s.posterior_slots) * s.H
+    per_seed, sequential, _, _ = rollout_figures(cfg, s)
+    env_steps = n_seeds * per_seed
     figures = TrainerFigures(
         seeds=n_seeds, init_s=init_s, compile_s=compile_s,
         phase_compile_s=tuple(compile_times.get(name, nan) for name in programs),
@@ -1019,7 +1052,8 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
         peak_gib=peak_memory_per_device_gib(jax.local_devices()[:devices]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
         xla_step_bytes=xla_bytes, xla_body_once=once[2], hlo_step_bytes=hlo_bytes, hlo_how=hlo_how,
-        sequential_steps=2 * s.H, devices=devices, state_bytes=exp.state_bytes(),
+        flops_how=flops_how,
+        sequential_steps=sequential, devices=devices, state_bytes=exp.state_bytes(),
     )
     del states
     return figures
@@ -1052,7 +1086,7 @@ def _num(x: float, spec: str, none: str = "n/a") -> str:
 
 
 def run_trainer(args) -> int:
-    from globex_jax.trainer import sizes_for
+    from globex_jax.algos import make_trainer
 
     counts = parse_counts(args.seeds)
     phases = tuple(p for p in args.phases.split(",") if p)
@@ -1079,8 +1113,8 @@ def run_trainer(args) -> int:
     n = args.ceiling_size or (1024 if device.platform == "cpu" else 8192)
     big = matmul_ceiling((1, n, n, n), prec, dtype)
     print(f"ceiling {n}^3 {dtype} matmul at {prec}: {big / 1e12:.1f} TFLOP/s", flush=True)
-    s = sizes_for(cfg, env)
-    B = rollout_batch(cfg, s)
+    s = make_trainer(cfg, env).sizes  # the algorithm's own episode sizes
+    _, sequential, B, slots_words = rollout_figures(cfg, s)
     floor_env = env.name in MJX_ENVS and "rollout" in phases and not args.no_floor
     floor_steps = min(s.H, 100)
 
@@ -1093,7 +1127,7 @@ def run_trainer(args) -> int:
         "| peak GiB per device | runs/h (per device) | projected run |"
     )
     rows = [header, "|" + "---|" * (header.count("|") - 1)]
-    shapes, loops = [], []
+    shapes, loops, flop_notes = [], [], []
     print(header, flush=True)
     for count in counts:
         shape = (count, rows_step, widest, widest)
@@ -1105,6 +1139,8 @@ def run_trainer(args) -> int:
         gbs = step_bytes / f.step_s / 1e9
         if f.hlo_how:
             loops.append(f"{count} seed(s): {f.hlo_how}")
+        if f.flops_how:
+            flop_notes.append(f"{count} seed(s): {f.flops_how}")
         floor_ms = float("nan")
         if floor_env:
             _progress(f"floor: raw mjx.step at batch {count} x {B}, {floor_steps} steps a scan")
@@ -1141,7 +1177,7 @@ def run_trainer(args) -> int:
         f"- command: `{command}`; git commit: {git_commit()}",
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}; {cfg.epochs} epochs of "
-        f"{cfg.tasks_per_epoch} x ({s.prior_slots} + {s.posterior_slots}) slots of {s.H} steps, "
+        f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "
         f"every {cfg.eval_every} epoch(s)",
@@ -1149,7 +1185,7 @@ def run_trainer(args) -> int:
         f"- ceilings at {prec}, {dtype} inputs and result: {n}^3 matmul {big / 1e12:.1f} TFLOP/s; step shape "
         + "; ".join(shapes),
         "- epoch s: best of {r} fused epochs (write + train + rollout, one program); rollout s (the next "
-        "epoch's collection, beside this epoch's evaluation on an evaluation epoch: 2 x H sequential steps) and "
+        "epoch's collection, beside this epoch's evaluation on an evaluation epoch) and "
         "train s (write + gradient steps): best of {r} runs of each phase, compiled apart; train steps/s: "
         "gradient steps of one seed per second (each step updates every vmapped seed); GFLOP/step: per seed, "
         "the matmuls of the train phase's jaxpr after "
@@ -1178,13 +1214,15 @@ def run_trainer(args) -> int:
         "analysis does; inner loops times their trip counts: `HloBytes`). HBM GB/s: XLA's figure where it "
         "has one of a step, else the HLO count (the cell names which), over train s / grad_steps_per_epoch; "
         "% of HBM: of " + bandwidth_note,
-        "- rollout ms/seq step: rollout s over its 2 x H = {} sequential control steps; floor ms/step: the "
+        "- rollout ms/seq step: rollout s over its {} sequential control steps ({}); floor ms/step: the "
         "raw mjx.step floor (`speed envs`' floor: n_frames mjx.step calls on the task's model, random "
         "controls, scans of {} steps, best of {} samples) at the rollout's batch, seeds x B = seeds x {} "
         "episodes side by side in a pass (passes.layout); {}".format(
-            2 * s.H, floor_steps, args.repeats, B,
+            sequential, "2 passes of H" if sequential == 2 * s.H else "pi_e's E x H, then pi's H",
+            floor_steps, args.repeats, B,
             "rollout / floor: their ratio" if floor_env else f"n/a here: {no_floor}"),
-    ] + ([f"- the HLO count's step loop: {'; '.join(loops)}"] if loops else [])
+    ] + ([f"- the HLO count's step loop: {'; '.join(loops)}"] if loops else []) + (
+        [f"- the matmul count: {'; '.join(flop_notes)}"] if flop_notes else [])
     _report(f"trainer: {datetime.date.today().isoformat()}, {machine()}", lines, rows, args.out)
     return 0
 

@@ -61,6 +61,13 @@ def test_the_paper_suite_validates_every_group():
         assert (g.env, g.algo, g.preset, g.seeds, g.sweep) == ("cheetah-vel-sparse", algo, "paper", [0, 1, 2], {})
         assert g.config == make_config("cheetah-vel-sparse", algo, "paper",
                                        dict(epochs=150, eval_every=2)).to_dict()
+    # MetaWorld (Fig. 6 and the MetaWorld issue's reach comparison): MetaCURE's metaworld config, 3 seeds, 100 epochs
+    metaworld = [("reach", "globex"), ("reach", "pearl")] + [
+        (env, algo) for env in ("reach-sparse", "reach-wall-sparse") for algo in ("metacure", "globex-metacure")]
+    for env, algo in metaworld:
+        g = by_name[f"{env}-{algo}"]
+        assert (g.env, g.algo, g.preset, g.seeds, g.sweep) == (env, algo, "paper", [0, 1, 2], {})
+        assert g.config == make_config(env, algo, "paper", dict(epochs=100, eval_every=2)).to_dict()
 
 
 def test_the_cpu_ablation_suite_is_the_paper_suites_point_robot_ablations_at_the_quick_schedule():

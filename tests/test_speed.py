@@ -71,6 +71,32 @@ def test_matmul_flops_counts_dots_grads_scans_and_vmaps():
     assert speed.matmul_flops(lambda a: (a @ w, jnp.sum(a))[1], x) == 0
 
 
+def test_matmul_flops_of_a_dynamic_while_loop_is_refused_or_counted_at_the_stated_trips():
+    import jax
+
+    x, sq = jnp.ones((64, 32)), jnp.ones((32, 32))
+    per_trip = 2 * 64 * 32 * 32
+
+    def dynamic(a, n):  # a trip count known only at run time, as MetaCURE's oracle rounds
+        return jax.lax.fori_loop(0, n, lambda i, c: c @ sq, a)
+
+    with pytest.raises(ValueError, match="no static trip count"):
+        speed.matmul_flops(dynamic, x, jnp.int32(3))
+    loops = []
+    assert speed.matmul_flops(dynamic, x, jnp.int32(3), while_trips=2, loops=loops) == 2 * per_trip
+    assert loops == [per_trip]
+    # inside a scan of 4: the loop is met once in the jaxpr and counted on every trip of the scan
+    scanned = lambda a, n: jax.lax.scan(lambda c, _: (dynamic(c, n), None), a, None, length=4)[0]  # noqa: E731
+    loops = []
+    assert speed.matmul_flops(scanned, x, jnp.int32(3), while_trips=1, loops=loops) == 4 * per_trip
+    assert loops == [per_trip]
+    # static bounds make a scan: counted exactly, no while_trips needed
+    assert speed.matmul_flops(lambda a: jax.lax.fori_loop(0, 3, lambda i, c: c @ sq, a), x) == 3 * per_trip
+    # a while loop without matmuls costs nothing and needs no trip count
+    assert speed.matmul_flops(lambda a, n: jax.lax.fori_loop(0, n, lambda i, c: c + 1.0, a) @ sq, x,
+                              jnp.int32(3)) == per_trip
+
+
 @pytest.mark.parametrize("text", ["", "0", "1,x", "-1"])
 @pytest.mark.parametrize("tool", ["trainer", "profile"])
 def test_bad_seed_counts_exit_2(tool, text, capsys):
@@ -441,3 +467,20 @@ def test_hlo_instruction_parse_forms():
     assert speed.parse_hlo_instruction("%c = s32[] constant(0)").operands == []
     assert speed.parse_hlo_instruction("%c = pred[] constant(false)").operands == []
     assert speed.parse_hlo_instruction("%p = f32[2]{0} parameter(1)").args == "1"
+
+
+def test_rollout_figures_count_each_familys_collection_by_hand():
+    from envs.registry import make_env
+    from globex_jax.algos import make_trainer
+    from globex_jax.config import make_config
+
+    env = make_env("point-robot")  # H = 20; the tiny preset: 2 draws an epoch, 2 test tasks, evaluated at epoch 0
+    cfg = make_config("point-robot", "metacure", "tiny")
+    # 2 draws x (2 pi_e meta-episodes of 2 episodes + 1 prior, 2 posterior, 1 extra pi episode) x 20 steps = 320;
+    # sequential: the meta-episode's 2 x 20, then pi's 20; B: the 8 pi episodes of pass 2 beside the 2 test tasks'
+    steps, sequential, B, _ = speed.rollout_figures(cfg, make_trainer(cfg, env).sizes)
+    assert (steps, sequential, B) == (320, 60, 10)
+    cfg = make_config("point-robot", "globex", "tiny")
+    # 2 draws x (1 prior + 1 posterior slot) x 20 = 80; two passes of 20; pass 1: 2 slots + 2 test tasks x 2 episodes
+    steps, sequential, B, _ = speed.rollout_figures(cfg, make_trainer(cfg, env).sizes)
+    assert (steps, sequential, B) == (80, 40, 6)
