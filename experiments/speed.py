@@ -95,17 +95,21 @@ NO_BRAX = {"sawyer-reach", "sawyer-reach-wall"}
 class Program:
     """`steps` sequential calls of step(carry, key) -> carry inside one lax.scan, compiled and warm.
 
-    init(key) -> carry builds the batched carry. With `settle`, one step runs outside the
+    init(key, *init_args) -> carry builds the batched carry; the task banks go in init_args, not closed over:
+    as constants, XLA folds a deterministic reset at compile time (reach's vmapped reset at batch 16 did not
+    compile in 400 s on a CPU, and compiles in 35 s as an argument). With `settle`, one step runs outside the
     scan first, so a step whose output type differs from init's (brax's) still scans; ours
     keeps reset's type, which the tests check. A sample chains as many scans as last at
     least `min_sample_s`; `best_ms` keeps the fastest sample per control step.
     """
 
-    def __init__(self, init, step, batch, steps, key, settle=False, min_sample_s=0.2, compiler_options=None):
+    def __init__(self, init, step, batch, steps, key, settle=False, min_sample_s=0.2, compiler_options=None,
+                 init_args=()):
         self.batch, self.steps = batch, steps
         k_init, k_first, self._key = jax.random.split(key, 3)
         opts = compiler_options or None
-        carry = jax.jit((lambda k: step(init(k), k_first)) if settle else init, compiler_options=opts)(k_init)
+        first = (lambda k, *a: step(init(k, *a), k_first)) if settle else init
+        carry = jax.jit(first, compiler_options=opts)(k_init, *init_args)
 
         def run(carry, key):
             return jax.lax.scan(lambda c, k: (step(c, k), None), carry, jax.random.split(key, steps))[0]
@@ -146,7 +150,7 @@ def bench_ours(env, batch, steps, key) -> Program:
     # the tasks ride in the carry, unchanged: as constants, 1024 rand-params models would bloat the program
     tasks = _bank(env, batch, key)
 
-    def init(k):
+    def init(k, tasks):
         return jax.vmap(env.reset)(jax.random.split(k, batch), tasks), tasks
 
     def step(carry, k):
@@ -154,13 +158,13 @@ def bench_ours(env, batch, steps, key) -> Program:
         action = jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0)
         return jax.vmap(env.step)(state, action, tasks), tasks
 
-    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env))
+    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env), init_args=(tasks,))
 
 
 def bench_floor(env, batch, steps, key) -> Program:
     tasks = _bank(env, batch, key)
 
-    def init(k):
+    def init(k, tasks):
         return jax.vmap(env.reset)(jax.random.split(k, batch), tasks).physics, tasks
 
     def step(carry, k):
@@ -168,7 +172,7 @@ def bench_floor(env, batch, steps, key) -> Program:
         ctrl = jax.vmap(env.ctrl)(jax.random.uniform(k, (batch, env.action_size), minval=-1.0, maxval=1.0))
         return jax.vmap(lambda d, c, t: env.physics_step(env.task_model(t), d, c))(data, ctrl, tasks), tasks
 
-    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env))
+    return Program(init, step, batch, steps, key, compiler_options=compiler_options(env), init_args=(tasks,))
 
 
 def bench_brax(name, batch, steps, key) -> tuple[Program, int]:
