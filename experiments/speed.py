@@ -26,9 +26,10 @@ epoch's evaluation on an evaluation epoch, two passes of one batch of episodes;
 second; the train phase's matmul FLOP/s, its matmuls counted on its jaxpr
 (`matmul_flops`: every dot_general after dead-code elimination, the same on
 every backend; a while loop of dynamic trip count, MetaCURE's per-task oracle
-rounds, counted one trip a step, a lower bound that the notes name; XLA's cost analysis is printed beside it, but on a GPU it
-misses the library and Triton matmuls, and of a lowered module it can be
-empty), against two matmul ceilings measured in
+rounds, is counted one trip a step, a lower bound that the notes name; XLA's
+cost analysis is printed beside it, but on a GPU it misses the library and
+Triton matmuls, and of a lowered module it can be empty), against two matmul
+ceilings measured in
 the same process at the run's matmul_precision and compute_dtype (bfloat16
 inputs and result where compute_dtype is bfloat16): an N^3 matmul, and the
 step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]; the

@@ -15,10 +15,14 @@ SUITE=${SUITE:-experiments/suites/paper.toml}; LIMIT=${LIMIT:-520}; CACHE=${CACH
 TGZ=${TGZ:-groups.tgz}; LOG=${LOG:-groups}
 read -r -a groups <<< "${GROUPS_:?GROUPS_=\"NAME ...\": names of groups of $SUITE}"
 n=${#groups[@]}; share=$(python3 -c "print(round(0.9 / $n, 2))"); cores=$(( $(nproc) / n )); [ "$cores" -ge 1 ] || cores=1
-t0=$(date +%s); pids=(); dirs=(); core=0
-for g in "${groups[@]}"; do
+t0=$(date +%s); pids=(); dirs=(); lines=(); core=0
+for g in "${groups[@]}"; do  # every group's plan first: a bad name or a mismatched directory starts nothing
   line=$(python3 -m experiments.benchmark "$SUITE" --group "$g" --dry-run 2>"$OUT/$LOG-$g.err" | grep "^$g: ")
-  [ -n "$line" ] || { echo "$g: not a group of $SUITE: $(tail -1 "$OUT/$LOG-$g.err")" | tee -a "$OUT/$LOG.log"; exit 2; }
+  [ -n "$line" ] || { echo "$g: refused: $(tail -1 "$OUT/$LOG-$g.err")" | tee -a "$OUT/$LOG.log"; exit 2; }
+  lines+=("$line")
+done
+for i in "${!groups[@]}"; do
+  g=${groups[$i]}; line=${lines[$i]}
   rest=${line#"$g: "}; action=${rest%% *}; dir=${rest#"$action "}; dir=${dir%%:*}; dirs+=("$dir")
   echo "$line" | tee -a "$OUT/$LOG.log"
   [ "$action" = skip ] && continue
