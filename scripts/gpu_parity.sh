@@ -11,14 +11,14 @@
 set -u
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 source scripts/gpu_env.sh || exit 1
+source scripts/gpu_lib.sh
 ENV=${ENV:-cheetah-vel}; PRESET=${PRESET:-paper}; EPOCHS=${EPOCHS:-50}; SEEDS=${SEEDS:-0,1,2,3,4}; LIMIT=${LIMIT:-520}
 RUNS=runs/parity; CACHE=runs/xla-cache; mkdir -p "$RUNS"
 # NAME=FLAGS items separated by ';'; the first is the reference.
 SETTINGS=${SETTINGS:-"highest=--set matmul_precision=highest;bf16=--set matmul_precision=high --set compute_dtype=bfloat16"}
 IFS=';' read -r -a items <<< "$SETTINGS"
 names=(); for item in "${items[@]}"; do names+=("${item%%=*}"); done
-n=${#names[@]}; share=$(python3 -c "print(round(0.9 / $n, 2))"); cores=$(( $(nproc) / n ))
-t0=$(date +%s); pids=(); core=0
+N=${#names[@]}; t0=$(date +%s)
 for item in "${items[@]}"; do
   name=${item%%=*}; flags=${item#*=}
   dir=$RUNS/$ENV-$name
@@ -30,28 +30,14 @@ for item in "${items[@]}"; do
           --set eval_every=1 $flags --overwrite)
   fi
   echo "$name: python -m experiments.train ${args[*]}" | tee -a "$OUT/parity.log"
-  ( s=$(date +%s)
-    XLA_PYTHON_CLIENT_MEM_FRACTION=$share taskset -c "$core-$(( core + cores - 1 ))" timeout -s TERM "$LIMIT" \
-      python -u -m experiments.train "${args[@]}" --compile-cache "$CACHE" --quiet
-    echo "$name: rc $?, wall $(( $(date +%s) - s )) s" ) >> "$OUT/parity-$name.log" 2>&1 &
-  pids+=($!); core=$(( core + cores ))
+  start_run "$name" "$OUT/parity-$name.log" -m experiments.train "${args[@]}"
 done
-for p in "${pids[@]}"; do wait "$p"; done
+wait_runs
 echo "all stopped at $(( $(date +%s) - t0 )) s" | tee -a "$OUT/parity.log"
-for name in "${names[@]}"; do
-  grep -v -i -e warp -e settotalmass "$OUT/parity-$name.log" | tail -3
-  python3 - "$RUNS/$ENV-$name/metrics.jsonl" <<'PY'
-import json, sys
-try:
-    rows = [json.loads(l) for l in open(sys.argv[1])]
-except OSError:
-    sys.exit(print("  no metrics yet"))
-r = rows[-1]
-print(f"  epoch {r['epoch']}, wall_s {r.get('wall_s', float('nan')):.0f}, adapt_return {r.get('adapt_return')}")
-PY
-done
+for name in "${names[@]}"; do last_epoch "$name" "$OUT/parity-$name.log" "$RUNS/$ENV-$name"; done
 for name in "${names[@]:1}"; do
   python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field matmul_precision,compute_dtype \
     --epochs "$EPOCHS" --out "$OUT/parity-$ENV-$name" 2>&1 | tail -14
 done
-tar czf "$OUT/parity-runs.tgz" $(ls -d $RUNS/$ENV-*/{metrics.jsonl,metrics.csv,config.json,summary.json} 2>/dev/null)
+dirs=(); for name in "${names[@]}"; do dirs+=("$RUNS/$ENV-$name"); done
+pack_runs "$OUT/parity-runs.tgz" "${dirs[@]}"
