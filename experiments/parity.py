@@ -23,12 +23,10 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 import sys
 
 import numpy as np
-from scipy import stats as sps
 
 from experiments import stats
 from experiments.rundirs import NOT_COMPARED, ReportError, Run, load_run_dir
@@ -104,14 +102,13 @@ def parity(base_dir: str, new_dir: str, fields: list[str], epochs: int | None = 
     b = np.array([_final(base[s], metric, epochs) for s in seeds])
     n = np.array([_final(new[s], metric, epochs) for s in seeds])
     d = n - b
-    mean_d = float(np.mean(d))
-    sd = float(np.std(d, ddof=1))
-    half = float(sps.t.ppf((1 + stats.CONFIDENCE) / 2, d.size - 1) * sd / math.sqrt(d.size))
-    if sd == 0:
+    ci = stats.mean_ci(d)
+    mean_d = ci.estimate
+    test = stats.paired_test(b, n)  # H1 base > new, i.e. "new < base"; its t is of base - new
+    if test.p is None:  # the paired differences are all equal: worse exactly when they are negative
         p, t = (1.0 if mean_d >= 0 else 0.0), None
     else:
-        res = sps.ttest_rel(n, b, alternative="less")
-        p, t = float(res.pvalue), float(res.statistic)
+        p, t = test.p, -test.statistic
     base_mean = float(np.mean(b))
     floor = -margin * abs(base_mean)
     ok_test, ok_margin = p > alpha, mean_d >= floor
@@ -122,7 +119,7 @@ def parity(base_dir: str, new_dir: str, fields: list[str], epochs: int | None = 
         epoch=epochs, fields=list(fields), setting=setting, base_dir=base_dir, new_dir=new_dir,
         seeds=seeds, base=b.tolist(), new=n.tolist(), difference=d.tolist(),
         mean_base=base_mean, mean_new=float(np.mean(n)), mean_difference=mean_d,
-        difference_ci=[mean_d - half, mean_d + half], relative_difference=mean_d / abs(base_mean) if base_mean else None,
+        difference_ci=[ci.low, ci.high], relative_difference=mean_d / abs(base_mean) if base_mean else None,
         t=t, p=p, alpha=alpha, margin=margin, margin_floor=floor, test_passes=ok_test, margin_passes=ok_margin,
         verdict="not detectably worse" if ok_test and ok_margin else "worse",
     )

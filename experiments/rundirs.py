@@ -126,6 +126,11 @@ def load_run_dir(run_dir: str) -> list[Run]:
         raise ReportError(f"config: {run_dir} is damaged ({type(e).__name__}: {e})") from None
 
 
+def _row_scalars(rows: list[dict]) -> dict[str, float]:
+    """The final performance of every row metric that each of a run's rows has."""
+    return {m: final_performance([r[m] for r in rows]) for m in ROW_METRICS if all(m in r for r in rows)}
+
+
 def _runs(run_dir: str, record: dict, rows: list[dict]) -> list[Run]:
     # A tied sweep (`--sweep beta_g,beta_l=...`) is recorded under the key "beta_g,beta_l": each field is swept.
     config = record["config"]
@@ -143,7 +148,7 @@ def _runs(run_dir: str, record: dict, rows: list[dict]) -> list[Run]:
         if not mine:
             raise ReportError(f"metrics: {run_dir}/metrics.jsonl has no rows for seed {seed}"
                               + "".join(f", {k}={v:g}" for k, v in swept.items()))
-        scalars = {m: final_performance([r[m] for r in mine]) for m in ROW_METRICS if all(m in r for r in mine)}
+        scalars = _row_scalars(mine)
         scalars.update({name: values[key] for name, values in extra.items() if key in values})
         runs.append(Run(dir=run_dir, seed=seed, swept=swept, config=dict(config, **swept), preset=record["preset"],
                         rows=mine, git=record.get("git"), versions=record["versions"], device=record["device"],
@@ -163,7 +168,7 @@ def cut_at_epoch(runs: list[Run], epoch: int) -> tuple[list[Run], list[str]]:
             raise ReportError(f"epochs: {run.where()} ends at epoch {run.rows[-1]['epoch']}, before epoch {epoch}; "
                               "resume it (train --resume) or cut at an earlier epoch")
         rows = [r for r in run.rows if r["epoch"] <= epoch]
-        scalars = {m: final_performance([r[m] for r in rows]) for m in ROW_METRICS if all(m in r for r in rows)}
+        scalars = _row_scalars(rows)
         dropped |= set(run.scalars) - set(ROW_METRICS)
         out.append(dataclasses.replace(run, rows=rows, scalars=scalars))
     notes = [f"cut at epoch {epoch}: {', '.join(sorted(dropped))} (measured at the runs' end) left out"] if dropped \
