@@ -128,6 +128,62 @@ def settled_state(m: mujoco.MjModel, frames: int, steps: int = 50) -> mujoco.MjD
     return d
 
 
+def native_episode(m: mujoco.MjModel, rand_vec, actions, frames: int = 5, start_noise=None) -> dict:
+    """Meta-World's reset and steps on the host model `m`, with native MuJoCo (float64), written out with numpy
+    apart from the JAX env: the reference of the parity tests and of `experiments.physics` (solver options).
+
+    rand_vec: (object position, goal); actions [T, 4]. `start_noise` (dq [nq], dv [nv]), if given, is added to
+    the state after the reset (the yardstick of `experiments.physics`). Returns obs [T + 1, 39], and per step
+    [T]: reward, success, the fingers' distance to the goal, the most active contacts of one condim, and
+    `unstable`, how many times MuJoCo flagged a bad state.
+    """
+    from scipy.spatial.transform import Rotation
+
+    hand_low, hand_high = np.asarray(SawyerReach.hand_low), np.asarray(SawyerReach.hand_high)
+    obs_lo, obs_hi = np.r_[HAND_SPACE[0], -1.0], np.r_[HAND_SPACE[1], 1.0]
+    d = mujoco.MjData(m)
+    idx = lambda kind, name: mujoco.mj_name2id(m, kind, name)  # noqa: E731
+    hand, rc, lc, obj = (idx(mujoco.mjtObj.mjOBJ_BODY, n) for n in ("hand", "rightclaw", "leftclaw", "obj"))
+    sites = [idx(mujoco.mjtObj.mjOBJ_SITE, n) for n in ("rightEndEffector", "leftEndEffector")]
+    mujoco.mj_resetData(m, d)
+    for _ in range(50):
+        d.mocap_pos[0], d.mocap_quat[0], d.ctrl[:] = HAND_INIT, MOCAP_QUAT, (-1, 1)
+        mujoco.mj_step(m, d, nstep=frames)
+    d.qpos[9:12], d.qvel[9:15] = rand_vec[:3], 0.0
+    if start_noise is not None:
+        d.qpos[:] += start_noise[0]
+        d.qvel[:] += start_noise[1]
+    mujoco.mj_forward(m, d)
+    goal = np.asarray(rand_vec[3:], np.float64)
+
+    def frame():
+        grip = np.clip(np.linalg.norm(d.xpos[rc] - d.xpos[lc]) / 0.1, 0, 1)
+        quat = Rotation.from_matrix(d.xmat[obj].reshape(3, 3)).as_quat()
+        c = np.concatenate([d.xpos[hand], [grip], d.xpos[obj], quat, np.zeros(7)])
+        c[:4] = np.clip(c[:4], obs_lo, obs_hi)
+        return c
+
+    c = frame()
+    obs, reward, success, dist, contacts = [np.concatenate([c, c, np.zeros(3)])], [], [], [], []
+    margin = np.linalg.norm(np.asarray(HAND_INIT) - goal)
+    bad = [int(getattr(mujoco.mjtWarning, w)) for w in ("mjWARN_BADQACC", "mjWARN_BADQVEL", "mjWARN_BADQPOS")]
+    for a in np.clip(np.asarray(actions, np.float64), -1, 1):
+        d.mocap_pos[0] = np.clip(d.mocap_pos[0] + a[:3] / 100, hand_low, hand_high)
+        d.mocap_quat[0], d.ctrl[:] = MOCAP_QUAT, (a[3], -a[3])
+        mujoco.mj_step(m, d, nstep=frames)
+        mujoco.mj_forward(m, d)
+        obs.append(np.concatenate([frame(), obs[-1][:18], np.zeros(3)]))
+        r = np.linalg.norm(d.site_xpos[sites].mean(0) - goal)
+        x = (r - TARGET_RADIUS) / margin  # long-tail tolerance: 1 / ((3x)^2 + 1), 0.1 at the margin
+        reward.append(10.0 if r <= TARGET_RADIUS else 10.0 / (9 * x * x + 1))
+        success.append(r <= TARGET_RADIUS)
+        dist.append(r)
+        dims = [int(c.dim) for c in d.contact[: d.ncon]]
+        contacts.append(max([dims.count(k) for k in set(dims)], default=0))
+    return dict(obs=np.array(obs), reward=np.array(reward), success=np.array(success), dist=np.array(dist),
+                contacts=np.array(contacts), unstable=sum(int(d.warning[i].number) for i in bad))
+
+
 def quat_from_matrix(mat: jax.Array) -> jax.Array:
     """scipy's Rotation.from_matrix(mat).as_quat() (x, y, z, w; Markley's method, not made canonical): the branch
     of the largest of the diagonal and the trace, then normalised. mat: [3, 3], orthogonal."""
@@ -181,8 +237,15 @@ class SawyerReach(MjxEnv):
     # ML1's resampling rule: the object and the goal at least this far apart in the plane
     min_goal_obj_distance = 0.15
 
-    def load_model(self, solver):
-        return sawyer_model(self.xml, solver)
+    # The MJCF asks for Newton with 50 iterations and 50 line-search iterations at tolerance 1e-10, which MJX
+    # pays for: 45 ms a control step at batch 64 on an H200, 18 ms at 10 and 10. 8 and 8 is the
+    # cheapest set whose episodes stay inside the reference's own spread on both tasks (`python -m
+    # experiments.physics --robots sawyer-reach,sawyer-reach-wall`; envs/README.md, "Solver options").
+    default_solver = SolverOptions(iterations=8, ls_iterations=8)
+
+    @classmethod
+    def load_model(cls, solver):
+        return sawyer_model(cls.xml, solver)
 
     @property
     def ctrl_size(self):

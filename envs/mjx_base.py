@@ -135,9 +135,10 @@ class MjxEnv(MetaEnv):
         assert self.mj_model.nu == self.ctrl_size, (self.name, self.mj_model.nu)
 
     # ---- hooks -------------------------------------------------------------
-    def load_model(self, solver: SolverOptions) -> mujoco.MjModel:
+    @classmethod
+    def load_model(cls, solver: SolverOptions) -> mujoco.MjModel:
         """The host model the env steps, with `solver` applied (brax's MJCF `xml` by default)."""
-        return load_mj_model(self.xml, solver)
+        return load_mj_model(cls.xml, solver)
 
     @property
     def ctrl_size(self) -> int:

@@ -32,6 +32,15 @@ policy acts in JAX (the trainer's own `Agent`: deterministic action tanh(mean), 
 episode from the prior N(0, I), z_l from the local encoder on the last transition, sampled as in
 training), and the physics steps in native MuJoCo, one control step at a time for all episodes.
 
+The Sawyer arm (`sawyer-reach`, `sawyer-reach-wall`: reach and reach-wall; the -sparse envs share their
+physics) has no forward velocity and never terminates. Its episodes are Meta-World's reset and mocap control
+(`envs.metaworld.native_episode`) on the env's tasks: even episodes head for the goal for 40 steps and then
+dither (as the parity tests' fixed episodes), odd ones play uniform random actions. The return is the dense
+reward's; the per-step statistic in place of the velocity is the fingers' distance to the goal (the quantity
+the reward reads), pooled over steps for the KS test and averaged per episode; the rows add the final success
+rate and how far the hand strays from the reference's hand (max over steps, mean and max over episodes). The
+perturbed reference moves the state after the reset by 1e-7 U(-1, 1) per element.
+
 `--mjx LIST` reruns the random-action episodes of the listed settings in MJX (the env itself,
 float32, `env.reset_to` + `env.step` in a vmapped scan) and compares them with the native
 reference the same way: the statistics of the engine that trains, not only of MuJoCo.
@@ -54,7 +63,11 @@ ROBOTS = {
     "humanoid": ("humanoid-dir",),
     "hopper": ("hopper-rand-params",),
     "walker": ("walker-rand-params",),
+    # the Sawyer arm (MetaWorld): its -sparse envs share the physics and the dense reward's distance
+    "sawyer-reach": ("reach",),
+    "sawyer-reach-wall": ("reach-wall",),
 }
+SAWYER = ("sawyer-reach", "sawyer-reach-wall")
 PERTURBATION = 1e-7
 PASS_SE, PASS_P = 2.0, 0.05
 SNAP_FIELDS = ("qpos", "qvel", "xpos", "xipos", "ctrl", "cfrc_ext")
@@ -86,9 +99,9 @@ def parse_setting(text: str):
 
 
 def default_settings(ref_iterations: int, perturbations: int) -> list[str]:
-    """ref, `perturbations` perturbed copies, then iterations 1, 2, 4, ... up to the MJCF's, each with
+    """ref, `perturbations` perturbed copies, then iterations 1, 2, 4, ..., 16 below the MJCF's and the MJCF's, each with
     line-search iterations 4, 8 and the MJCF's, and the old default (1, 8, Euler damping off) for context."""
-    its = [i for i in (1, 2, 4, 8) if i < ref_iterations] + ["ref"]
+    its = [i for i in (1, 2, 4, 8, 16) if i < ref_iterations] + ["ref"]
     out = ["ref"] + [f"ref+1e-7#{j}" for j in range(perturbations)]
     for it in its:
         for ls in (4, 8, "ref"):
@@ -101,9 +114,7 @@ def resolved(env_cls, opts) -> tuple[int, int, bool]:
     """(iterations, ls_iterations, eulerdamp) that `opts` gives on the robot's MJCF."""
     import mujoco
 
-    from envs.mjx_base import load_mj_model
-
-    m = load_mj_model(env_cls.xml, opts)
+    m = env_cls.load_model(opts)
     damp = not (m.opt.disableflags & int(mujoco.mjtDisableBit.mjDSBL_EULERDAMP))
     return int(m.opt.iterations), int(m.opt.ls_iterations), bool(damp)
 
@@ -419,10 +430,122 @@ def policy_runner(env, agent, params, n: int, seed: int):
     return run
 
 
+# ---- the Sawyer arm (MetaWorld) --------------------------------------------------------------------------
+def sawyer_inputs(env, n: int, seed: int):
+    """n tasks, their rand_vecs [n, 6] and actions [n, H, 4]: even episodes head for the goal for 40 steps
+    (noisy) and then dither, odd ones are uniform random."""
+    import jax
+
+    from envs.metaworld import HAND_INIT
+
+    tasks = env.sample_tasks(jax.random.fold_in(jax.random.PRNGKey(seed), 10_000), n)
+    goal = np.asarray(tasks.goal, np.float64)
+    rng = np.random.default_rng(seed)
+    H = env.episode_length
+    actions = rng.uniform(-1.0, 1.0, (n, H, env.action_size))
+    for i in range(0, n, 2):
+        v = (goal[i] - np.asarray(HAND_INIT)) / (env.action_scale * 40)
+        actions[i, :40, :3] = np.clip(v + rng.uniform(-0.2, 0.2, (40, 3)), -1, 1)
+        actions[i, 40:, :3] = rng.uniform(-0.1, 0.1, (H - 40, 3))
+    rand_vecs = np.concatenate([np.asarray(tasks.obj_init, np.float64), goal], 1)
+    return tasks, rand_vecs, actions
+
+
+def sawyer_native(env, opts, rand_vecs, actions, seed: int, draw):
+    from envs.metaworld import native_episode, sawyer_model
+
+    m = sawyer_model(env.xml, opts)
+    out = []
+    for e, (rv, acts) in enumerate(zip(rand_vecs, actions)):
+        noise = None
+        if draw is not None:
+            rng = np.random.default_rng([seed + 1, draw, e])
+            noise = (PERTURBATION * rng.uniform(-1, 1, m.nq), PERTURBATION * rng.uniform(-1, 1, m.nv))
+        out.append(native_episode(m, rv, acts, env.n_frames, noise))
+    return {k: np.stack([o[k] for o in out]) for k in ("obs", "reward", "success", "dist", "unstable")}
+
+
+def sawyer_mjx(env_cls, opts, tasks, actions):
+    """The same episodes through the env itself in MJX (float32): reset, then env.step in a vmapped scan."""
+    import jax
+    import jax.numpy as jnp
+    from mujoco import mjx
+
+    from envs.base import compiler_options
+
+    env = env_cls(solver=opts)
+
+    def episode(task, acts):
+        s0 = env.reset(jax.random.PRNGKey(0), task)
+
+        def body(s, a):
+            s1 = env.step(s, a, task)
+            # the positions after the step, as env.step reads them for its reward
+            now = mjx.kinematics(env.task_model(task), s1.physics)
+            d = jnp.linalg.norm(env.tcp_center(now) - task.goal)
+            return s1, (s1.obs, s1.reward, s1.info["success"], d)
+
+        _, (obs, reward, success, dist) = jax.lax.scan(body, s0, acts)
+        return jnp.concatenate([s0.obs[None], obs]), reward, success, dist
+
+    fn = jax.jit(jax.vmap(episode), compiler_options=compiler_options(env))
+    obs, reward, success, dist = (np.asarray(x, np.float64) for x in fn(tasks, jnp.asarray(actions, jnp.float32)))
+    return dict(obs=obs, reward=reward, success=success > 0.5, dist=dist, unstable=np.zeros(len(obs), int))
+
+
+def sawyer_stats(ep: dict) -> dict:
+    """episode_stats' fields for the arm: the distance to the goal stands in for the velocity."""
+    returns = ep["reward"].sum(1)
+    dist = ep["dist"]
+    return dict(returns=returns, lengths=np.full(len(returns), dist.shape[1]), velocity=dist.ravel(),
+                episode_velocity=dist.mean(1), full_returns=returns, full_velocity=dist.ravel(),
+                unstable_episodes=int((np.asarray(ep["unstable"]) > 0).sum()),
+                success=ep["success"][:, -1], hand=ep["obs"][:, :, :3])
+
+
+def sawyer_rows(robot, settings, n, seed, mjx_settings, log):
+    from envs.registry import env_class, make_env
+
+    name = ROBOTS[robot][0]
+    env = make_env(name)
+    tasks, rand_vecs, actions = sawyer_inputs(env, n, seed)
+    results, ref, mjx_ref = [], None, None
+    for engine, group in (("native", settings), ("mjx", mjx_settings)):
+        for text in group:
+            label, opts, perturbed = parse_setting(text)
+            if engine == "mjx" and perturbed is not None:
+                raise ValueError(f"--mjx: {text!r}: the Sawyer's MJX rows run from the env's own reset, unperturbed")
+            t0 = time.perf_counter()
+            if engine == "native":
+                ep = sawyer_native(env, opts, rand_vecs, actions, seed, perturbed)
+            else:
+                ep = sawyer_mjx(env_class(name), opts, tasks, actions)
+            stats = sawyer_stats(ep)
+            wall = time.perf_counter() - t0
+            if engine == "native" and label == "ref":
+                ref = stats
+            its, ls, damp = resolved(env_class(name), opts)
+            baselines = [(engine, ref)] + ([("mjx vs mjx ref", mjx_ref)] if engine == "mjx" and mjx_ref else [])
+            for kind, base in baselines:
+                stray = np.abs(stats["hand"] - base["hand"]).max(axis=(1, 2))
+                row = dict(robot=robot, env=name, engine=kind, setting=label, iterations=its, ls_iterations=ls,
+                           eulerdamp=damp, perturbed=perturbed is not None, episodes=n, wall_s=round(wall, 2),
+                           **compare(stats, base), success_rate=float(stats["success"].mean()),
+                           ref_success_rate=float(base["success"].mean()),
+                           hand_stray_mean=float(stray.mean()), hand_stray_max=float(stray.max()))
+                results.append(row)
+                log(row)
+            if engine == "mjx" and label == "ref":
+                mjx_ref = stats
+    return results
+
+
 # ---- the driver ---------------------------------------------------------------------------------
 def robot_rows(robot, settings, n, seed, mjx_settings, log):
     from envs.registry import env_class, make_env
 
+    if robot in SAWYER:
+        return sawyer_rows(robot, settings, n, seed, mjx_settings, log)
     names = ROBOTS[robot]
     envs = {name: make_env(name) for name in names}
     lead = envs[names[0]]
@@ -544,6 +667,20 @@ def markdown(rows) -> str:
             f"| {r['mean_length']:.1f} | {r['unstable_episodes']} | {'pass' if r['passed'] else 'FAIL'} "
             f"| {r['full_diff_in_ref_se']:+.2f}, {r['full_ks_p']:.3g} | {'pass' if r['full_passed'] else 'FAIL'} |"
         )
+    return "\n".join(lines)
+
+
+def sawyer_table(rows) -> str:
+    """The Sawyer arm's rows: the statistics, the final success rate and the hand's stray from the baseline's."""
+    lines = ["| env | engine | setting (it, ls) | return ± s.e. | Δ / ref s.e. | KS p (distance to goal) "
+             "| success rate (baseline's) | hand stray, mean / max (mm) | unstable | pass |", "|" + "---|" * 10]
+    for r in rows:
+        lines.append(
+            f"| {r['env']} | {r['engine']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}) "
+            f"| {r['mean_return']:.2f} ± {r['se']:.2f} | {r['diff_in_ref_se']:+.2f} | {r['ks_p']:.3g} "
+            f"| {r['success_rate']:.3f} ({r['ref_success_rate']:.3f}) "
+            f"| {1e3 * r['hand_stray_mean']:.3g} / {1e3 * r['hand_stray_max']:.3g} | {r['unstable_episodes']} "
+            f"| {'pass' if r['passed'] else 'FAIL'} |")
     return "\n".join(lines)
 
 
@@ -681,7 +818,12 @@ def main(argv=None) -> int:
             with open(path) as f:
                 rows = json.load(f)["rows"]
             (costs if rows and "ms_per_step" in rows[0] else stats).extend(rows)
-        print(summary_table(stats, costs, [t for t in args.settings.split(";") if t]))
+        skip = [t for t in args.settings.split(";") if t]
+        arm = [r for r in stats if "hand_stray_max" in r]
+        print(summary_table([r for r in stats if r not in arm], costs, skip))
+        if arm:
+            print()
+            print(sawyer_table([r for r in arm if r["setting"] not in skip]))
         return 0
 
     from envs.registry import env_class
@@ -701,6 +843,9 @@ def main(argv=None) -> int:
         print(json.dumps({k: v for k, v in row.items() if k not in ("returns",)}), flush=True)
 
     rows = []
+    if args.parity and any(r in SAWYER for r in robots):
+        p.error("--parity: the Sawyer's MJX-against-native parity is tests/test_metaworld.py's (Meta-World's reset "
+                "and mocap control); leave sawyer-reach and sawyer-reach-wall out")
     if args.parity:
         import jax
 
@@ -749,6 +894,10 @@ def main(argv=None) -> int:
     print(markdown(rows))
     print()
     print(yardstick(rows))
+    arm = [r for r in rows if "hand_stray_max" in r]
+    if arm:
+        print()
+        print(sawyer_table(arm))
     if args.out:
         with open(args.out, "w") as f:
             json.dump(dict(command="python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None else argv),

@@ -273,14 +273,18 @@ CHOSEN_SOLVER = {
     "humanoid-dir": (4, 8),
     "hopper-rand-params": (1, 8),
     "walker-rand-params": (4, 8),
+    # MetaWorld's Sawyer arm (envs/metaworld.py): the MJCF's 50 and 50, lowered by experiments.physics
+    "reach": (8, 8),
+    "reach-wall": (8, 8),
 }
 
 
-@pytest.mark.parametrize("name", ROBOT_ENVS)
+@pytest.mark.parametrize("name", ROBOT_ENVS + ["reach", "reach-wall"])
 def test_default_solver_lowers_only_iterations(name):
-    from envs.mjx_base import XML_SOLVER, load_mj_model
+    from envs.mjx_base import XML_SOLVER
 
-    opt, ref = make_env(name).mj_model.opt, load_mj_model(make_env(name).xml, XML_SOLVER).opt
+    env = make_env(name)
+    opt, ref = env.mj_model.opt, type(env).load_model(XML_SOLVER).opt
     assert not opt.disableflags & mujoco.mjtDisableBit.mjDSBL_EULERDAMP, "Euler damping must stay on"
     assert opt.solver == ref.solver == mujoco.mjtSolver.mjSOL_NEWTON
     assert (opt.iterations, opt.ls_iterations) == CHOSEN_SOLVER[name]

@@ -4,7 +4,7 @@ The fast tests need no MJX compile: sizes, presets, goal sampling, the model's c
 against hand-computed cases, the quaternion against scipy, and the success_rate metric. The slow ones compile:
 - one float32 rollout of `reach` (a scan of env.step over fixed actions, vmapped over episodes), against
   `native_episode` (mj_step of the project's MuJoCo on the env's own model, Meta-World's procedure written out
-  here with numpy) and, where scripts/metaworld_venv.sh has built it, against native Meta-World itself;
+  with numpy in envs/metaworld.py, apart from the JAX env) and, where scripts/metaworld_venv.sh has built it, against native Meta-World itself;
 - the same in x64 for reach and reach-wall, in a subprocess (this file run as a script) started when the
   module begins, so its compiles overlap this process's;
 - one tiny training epoch through the CLI, also started when the module begins.
@@ -25,6 +25,8 @@ import mujoco
 import numpy as np
 import pytest
 
+from envs.metaworld import native_episode
+from envs.mjx_base import XML_SOLVER
 from envs.registry import make_env
 
 slow = pytest.mark.slow
@@ -68,50 +70,6 @@ def fixed_episodes(env, key=7):
     return tasks, rand_vecs, actions
 
 
-def native_episode(m: mujoco.MjModel, rand_vec, actions, frames=5) -> dict:
-    """Meta-World's reset and steps on `m` with the project's native MuJoCo (float64): obs [T + 1, 39],
-    reward, success, the fingers' distance to the goal and the active contacts of each condim [T]."""
-    from scipy.spatial.transform import Rotation
-
-    d = mujoco.MjData(m)
-    idx = lambda kind, name: mujoco.mj_name2id(m, kind, name)  # noqa: E731
-    hand, rc, lc, obj = (idx(mujoco.mjtObj.mjOBJ_BODY, n) for n in ("hand", "rightclaw", "leftclaw", "obj"))
-    sites = [idx(mujoco.mjtObj.mjOBJ_SITE, n) for n in ("rightEndEffector", "leftEndEffector")]
-    mujoco.mj_resetData(m, d)
-    for _ in range(50):
-        d.mocap_pos[0], d.mocap_quat[0], d.ctrl[:] = HAND_INIT, (1, 0, 1, 0), (-1, 1)
-        mujoco.mj_step(m, d, nstep=frames)
-    d.qpos[9:12], d.qvel[9:15] = rand_vec[:3], 0.0
-    mujoco.mj_forward(m, d)
-    goal = np.asarray(rand_vec[3:], np.float64)
-
-    def frame():
-        grip = np.clip(np.linalg.norm(d.xpos[rc] - d.xpos[lc]) / 0.1, 0, 1)
-        quat = Rotation.from_matrix(d.xmat[obj].reshape(3, 3)).as_quat()
-        c = np.concatenate([d.xpos[hand], [grip], d.xpos[obj], quat, np.zeros(7)])
-        c[:4] = np.clip(c[:4], OBS_LO, OBS_HI)
-        return c
-
-    c = frame()
-    obs, reward, success, dist, contacts = [np.concatenate([c, c, np.zeros(3)])], [], [], [], []
-    margin = np.linalg.norm(HAND_INIT - goal)
-    for a in np.clip(np.asarray(actions, np.float64), -1, 1):
-        d.mocap_pos[0] = np.clip(d.mocap_pos[0] + a[:3] / 100, HAND_LOW, HAND_HIGH)
-        d.mocap_quat[0], d.ctrl[:] = (1, 0, 1, 0), (a[3], -a[3])
-        mujoco.mj_step(m, d, nstep=frames)
-        mujoco.mj_forward(m, d)
-        obs.append(np.concatenate([frame(), obs[-1][:18], np.zeros(3)]))
-        r = np.linalg.norm(d.site_xpos[sites].mean(0) - goal)
-        x = (r - 0.05) / margin  # long-tail tolerance: 1 / ((3x)^2 + 1), 0.1 at the margin
-        reward.append(10.0 if r <= 0.05 else 10.0 / (9 * x * x + 1))
-        success.append(r <= 0.05)
-        dist.append(r)
-        dims = [int(c.dim) for c in d.contact[: d.ncon]]
-        contacts.append(max([dims.count(k) for k in set(dims)], default=0))
-    return dict(obs=np.array(obs), reward=np.array(reward), success=np.array(success), dist=np.array(dist),
-                contacts=np.array(contacts))
-
-
 def native_metaworld(name, rand_vecs, actions) -> dict:
     """Native Meta-World's episodes (tests/metaworld_native_worker.py in its own virtualenv)."""
     with tempfile.TemporaryDirectory() as td:
@@ -151,18 +109,28 @@ def errors(ours: dict, ref: dict, dist: np.ndarray) -> dict:
 
 
 def parity(name: str, with_metaworld: bool, env=None, rollout=None) -> dict:
-    """Our env (this process's precision) against native MuJoCo on its model, and native Meta-World."""
+    """Our env (this process's precision, its default solver options) against native MuJoCo on its model; with
+    `with_metaworld`, also the env on the MJCF's own options (Meta-World's: 50 and 50) against native Meta-World,
+    so that the comparison measures the implementation, not the lowered iterations."""
     env = make_env(name) if env is None else env
     rollout = make_rollout(env) if rollout is None else rollout
     tasks, rand_vecs, actions = fixed_episodes(env)
-    obs, reward, success = rollout(tasks, jnp.asarray(actions))
-    ours = dict(obs=np.asarray(obs), reward=np.asarray(reward), success=np.asarray(success))
-    ref = [native_episode(env.mj_model, rv, a) for rv, a in zip(rand_vecs, actions)]
-    ref = {k: np.stack([r[k] for r in ref]) for k in ref[0]}
+
+    def both(env, rollout):
+        obs, reward, success = rollout(tasks, jnp.asarray(actions))
+        ours = dict(obs=np.asarray(obs), reward=np.asarray(reward), success=np.asarray(success))
+        ref = [native_episode(env.mj_model, rv, a) for rv, a in zip(rand_vecs, actions)]
+        return ours, {k: np.stack([r[k] for r in ref]) for k in ref[0]}
+
+    ours, ref = both(env, rollout)
     out = dict(dtype=str(ours["obs"].dtype), native=errors(ours, ref, ref["dist"]),
-               goal_slots=float(np.abs(ours["obs"][..., 36:]).max()), max_contacts=int(ref["contacts"].max()))
+               goal_slots=float(np.abs(ours["obs"][..., 36:]).max()), max_contacts=int(ref["contacts"].max()),
+               solver=[int(env.mj_model.opt.iterations), int(env.mj_model.opt.ls_iterations)])
     if with_metaworld:
+        xml_env = type(env)(solver=XML_SOLVER)
+        ours, ref = both(xml_env, make_rollout(xml_env))
         mw = native_metaworld(name, rand_vecs, actions)
+        out["native_xml"] = errors(ours, ref, ref["dist"])
         out["metaworld"] = errors(ours, mw, ref["dist"])
         out["metaworld_vs_native"] = errors(ref, mw, ref["dist"])
         out["versions"] = str(mw["versions"])
@@ -219,6 +187,14 @@ def test_sizes_dt_and_flags(name):
     assert (cls.obs_size, cls.action_size, cls.episode_length) == (39, 4, 150)
     assert cls.has_success and not cls.can_terminate and not cls.fixed_tasks
     assert cls.sparse == name.endswith("-sparse")
+    # Meta-World's hand box and observation bounds, written out above, are the ones the env and
+    # envs.metaworld.native_episode use
+    from envs.metaworld import HAND_SPACE
+
+    np.testing.assert_array_equal(np.r_[cls.hand_low], HAND_LOW)
+    np.testing.assert_array_equal(np.r_[cls.hand_high], HAND_HIGH)
+    np.testing.assert_array_equal(np.r_[HAND_SPACE[0], -1.0], OBS_LO)
+    np.testing.assert_array_equal(np.r_[HAND_SPACE[1], 1.0], OBS_HI)
 
 
 def test_model_timestep_frames_and_changes(envs):
@@ -226,7 +202,12 @@ def test_model_timestep_frames_and_changes(envs):
         env = envs[name]
         m = env.mj_model
         assert env.timestep == pytest.approx(0.0025) and env.n_frames == 5 and env.dt == pytest.approx(0.0125)
-        assert (m.opt.iterations, m.opt.tolerance, int(m.opt.cone)) == (50, 1e-10, int(mujoco.mjtCone.mjCONE_ELLIPTIC))
+        # the MJCF's solver (Newton, 50 and 50, tolerance 1e-10, elliptic cones); the env's default lowers the
+        # iterations only (tests/test_envs_mjx.py checks the rest of MjOption)
+        ref = type(env).load_model(XML_SOLVER).opt
+        assert (ref.iterations, ref.ls_iterations, ref.tolerance) == (50, 50, 1e-10)
+        assert (m.opt.iterations, m.opt.ls_iterations) == (8, 8)
+        assert (m.opt.tolerance, int(m.opt.cone)) == (1e-10, int(mujoco.mjtCone.mjCONE_ELLIPTIC))
         obj = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "objGeom")
         assert int(m.geom_type[obj]) == int(mujoco.mjtGeom.mjGEOM_MESH)
         mesh = int(m.geom_dataid[obj])

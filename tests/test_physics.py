@@ -82,3 +82,32 @@ def test_native_episodes_score_the_spec_reward(name):
     if name.startswith("cheetah") or name.endswith("rand-params"):
         np.testing.assert_allclose(v, np.diff(snaps["qpos"][:, :, 0], axis=1) / env.dt)
     assert v.shape == (n, steps) and np.isfinite(v).all()
+
+
+def test_sawyer_rows_score_the_reference_and_refuse_an_unstable_set():
+    """The Sawyer arm's check (native MuJoCo, Meta-World's reset and mocap control): the reference matches
+    itself exactly, a start moved by 1e-7 strays a little, and one Newton iteration (unstable) fails."""
+    env = make_env("reach")
+    tasks, rand_vecs, actions = physics.sawyer_inputs(env, 4, seed=0)
+    assert actions.shape == (4, env.episode_length, 4) and rand_vecs.shape == (4, 6)
+    assert np.abs(actions).max() <= 1.0
+    np.testing.assert_array_equal(rand_vecs[:, 3:], np.asarray(tasks.goal, np.float64))
+    seen = []
+    rows = physics.sawyer_rows("sawyer-reach", ["ref", "ref+1e-7", "1,4"], 4, 0, [], seen.append)
+    assert seen == rows and [r["setting"] for r in rows] == ["ref", "ref+1e-7", "1,4"]
+    ref, moved, one = rows
+    assert ref["passed"] and ref["hand_stray_max"] == 0.0 and ref["diff"] == 0.0
+    assert ref["success_rate"] > 0, "no episode reached the goal: the success rate went unchecked"
+    assert ref["mean_length"] == env.episode_length  # never terminates
+    assert moved["passed"] and 0.0 < moved["hand_stray_max"] < 1e-2
+    assert moved["success_rate"] == ref["success_rate"]
+    assert not one["passed"] and one["unstable_episodes"] > 0
+    table = physics.sawyer_table(rows)
+    assert table.count("\n") == 2 + len(rows) - 1 and "FAIL" in table
+
+
+def test_sawyer_refuses_what_it_cannot_run():
+    with pytest.raises(ValueError, match="unperturbed"):
+        physics.sawyer_rows("sawyer-reach", ["ref"], 2, 0, ["ref+1e-7"], lambda r: None)
+    with pytest.raises(SystemExit):
+        physics.main(["--robots", "sawyer-reach", "--parity", "--settings", "ref"])
