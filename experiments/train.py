@@ -443,8 +443,9 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
     cfg = exp.cfg
     t_start = time.perf_counter()
 
-    def note(text: str) -> None:  # explains the silent first minutes (init, then the compile), --quiet too:
-        print(text, file=sys.stderr, flush=True)  # a log of a run stopped before its first epoch says where
+    def note(text: str) -> None:  # explains the silent first minute (init, then the compile)
+        if not args.quiet:
+            print(text, file=sys.stderr, flush=True)
 
     if args.resume is not None:
         states, meta = ckpt.restore_latest(exp.abstract_state, record)
