@@ -99,8 +99,9 @@ def parse_setting(text: str):
 
 
 def default_settings(ref_iterations: int, perturbations: int) -> list[str]:
-    """ref, `perturbations` perturbed copies, then iterations 1, 2, 4, ..., 16 below the MJCF's and the MJCF's, each with
-    line-search iterations 4, 8 and the MJCF's, and the old default (1, 8, Euler damping off) for context."""
+    """ref, `perturbations` perturbed copies, then iterations 1, 2, 4, 8 and 16 where below the MJCF's, and the
+    MJCF's, each with line-search iterations 4, 8 and the MJCF's, and the old default (1, 8, Euler damping off)
+    for context."""
     its = [i for i in (1, 2, 4, 8, 16) if i < ref_iterations] + ["ref"]
     out = ["ref"] + [f"ref+1e-7#{j}" for j in range(perturbations)]
     for it in its:
@@ -508,13 +509,14 @@ def sawyer_rows(robot, settings, n, seed, mjx_settings, log):
 
     name = ROBOTS[robot][0]
     env = make_env(name)
+    moved = [t for t in mjx_settings if parse_setting(t)[2] is not None]
+    if moved:
+        raise ValueError(f"--mjx: {moved[0]!r}: the Sawyer's MJX rows run from the env's own reset, unperturbed")
     tasks, rand_vecs, actions = sawyer_inputs(env, n, seed)
     results, ref, mjx_ref = [], None, None
     for engine, group in (("native", settings), ("mjx", mjx_settings)):
         for text in group:
             label, opts, perturbed = parse_setting(text)
-            if engine == "mjx" and perturbed is not None:
-                raise ValueError(f"--mjx: {text!r}: the Sawyer's MJX rows run from the env's own reset, unperturbed")
             t0 = time.perf_counter()
             if engine == "native":
                 ep = sawyer_native(env, opts, rand_vecs, actions, seed, perturbed)
@@ -884,8 +886,8 @@ def main(argv=None) -> int:
                                date=datetime.date.today().isoformat(), **meta, rows=rows), f, indent=1)
         return 0
     mjx = [s for s in args.mjx.split(";") if s]
-    if mjx and "ref" not in grid(robots[0]):
-        p.error("--mjx compares with the native reference: keep 'ref' in --settings")
+    if grid(robots[0])[0] != "ref":
+        p.error("--settings: every row is compared with the native reference, so 'ref' comes first")
     if not args.policy_only:
         for robot in robots:
             rows += robot_rows(robot, grid(robot), args.episodes, args.seed, mjx, log)

@@ -111,3 +111,5 @@ def test_sawyer_refuses_what_it_cannot_run():
         physics.sawyer_rows("sawyer-reach", ["ref"], 2, 0, ["ref+1e-7"], lambda r: None)
     with pytest.raises(SystemExit):
         physics.main(["--robots", "sawyer-reach", "--parity", "--settings", "ref"])
+    with pytest.raises(SystemExit):  # every row is compared with the reference: it must come first
+        physics.main(["--robots", "sawyer-reach", "--settings", "8,8;ref"])
