@@ -4,7 +4,8 @@ The fast tests need no MJX compile: sizes, presets, goal sampling, the model's c
 against hand-computed cases, the quaternion against scipy, and the success_rate metric. The slow ones compile:
 - one float32 rollout of `reach` (a scan of env.step over fixed actions, vmapped over episodes), against
   `native_episode` (mj_step of the project's MuJoCo on the env's own model, Meta-World's procedure written out
-  with numpy in envs/metaworld.py, apart from the JAX env) and, where scripts/metaworld_venv.sh has built it, against native Meta-World itself;
+  with numpy in envs/metaworld.py, apart from the JAX env) and, where scripts/metaworld_venv.sh has built it,
+  against native Meta-World itself (on the MJCF's solver options, Meta-World's own);
 - the same in x64 for reach and reach-wall, in a subprocess (this file run as a script) started when the
   module begins, so its compiles overlap this process's;
 - one tiny training epoch through the CLI, also started when the module begins.
