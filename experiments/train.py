@@ -19,6 +19,7 @@ loss or parameter; 128 + the signal's number when stopped by SIGINT or SIGTERM.
 from __future__ import annotations
 
 import argparse
+import datetime
 import json
 import os
 import platform
@@ -443,8 +444,12 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
     cfg = exp.cfg
     t_start = time.perf_counter()
 
-    def note(text: str) -> None:  # explains the silent first minute (init, then the compile)
-        if not args.quiet:
+    def note(text: str, echo: bool = True) -> None:
+        """Explains the silent first minutes (init, then the compile) on stderr (with `echo`, unless --quiet), and
+        always in the run directory's `progress.log`, so that a run stopped before its first epoch says where."""
+        with open(os.path.join(out, "progress.log"), "a") as f:
+            f.write(f"{datetime.datetime.now().isoformat(timespec='seconds')} {text}\n")
+        if echo and not args.quiet:
             print(text, file=sys.stderr, flush=True)
 
     if args.resume is not None:
@@ -456,6 +461,7 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         # TensorBoard discards the earlier events from the first env step this process logs again.
         purge_step = int(np.max(jax.device_get(states.env_steps))) + 1
         print(f"resumed {out} from epoch {start} of {cfg.epochs} ({ckpt.path(start)})", file=sys.stderr)
+        note(f"resumed from epoch {start} of {cfg.epochs}", echo=False)  # the line above is its stderr note
     else:
         note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
              "collection")

@@ -21,16 +21,21 @@ start_run() {
 # wait_runs: wait for every process start_run started.
 wait_runs() { local p; for p in "${PIDS[@]}"; do wait "$p"; done; }
 
-# last_epoch NAME LOGFILE RUN_DIR: the tail of a process's log, then its run's last epoch, wall_s and evaluation.
+# last_epoch NAME LOGFILE RUN_DIR: the tail of a process's log, then its run's last epoch, wall_s and evaluation
+# (before the first epoch: the last phase of its progress.log).
 last_epoch() {
   echo "$1:"
   [ -f "$2" ] && grep -v -i -e warp -e settotalmass "$2" | tail -3
-  python3 - "$3/metrics.jsonl" <<'PY'
-import json, sys
+  python3 - "$3" <<'PY'
+import json, os, sys
 try:
-    rows = [json.loads(l) for l in open(sys.argv[1])]
+    rows = [json.loads(l) for l in open(os.path.join(sys.argv[1], "metrics.jsonl"))]
 except OSError:
-    sys.exit(print("  no metrics yet"))
+    try:  # the trainer's phases (init, compile) with their times, --quiet too
+        last = open(os.path.join(sys.argv[1], "progress.log")).read().splitlines()[-1]
+    except (OSError, IndexError):
+        last = "none logged"
+    sys.exit(print(f"  no metrics yet; last phase: {last}"))
 ev = [r for r in rows if r.get("adapt_return") is not None]
 r = rows[-1]
 last = {k: ev[-1].get(k) for k in ("adapt_return", "success_rate") if ev and ev[-1].get(k) is not None}
@@ -38,10 +43,10 @@ print(f"  epoch {r['epoch']}, wall_s {r.get('wall_s', float('nan')):.0f}; last e
 PY
 }
 
-# pack_runs TGZ RUN_DIR...: the runs' metrics, configs and summaries into TGZ.
+# pack_runs TGZ RUN_DIR...: the runs' metrics, configs, summaries and phase logs into TGZ.
 pack_runs() {
   local tgz=$1 d f files=(); shift
-  for d in "$@"; do for f in metrics.jsonl metrics.csv config.json summary.json; do
+  for d in "$@"; do for f in metrics.jsonl metrics.csv config.json summary.json progress.log; do
     [ -f "$d/$f" ] && files+=("$d/$f"); done; done
   [ ${#files[@]} -eq 0 ] || tar czf "$tgz" "${files[@]}"
 }

@@ -131,6 +131,10 @@ def test_stop_then_resume_equals_the_uninterrupted_run(straight, tmp_path, capsy
     code, err = resume(out, capsys)
     assert code == 0
     assert err == f"resumed {out} from epoch 3 of {EPOCHS} ({out / 'checkpoints' / '3'})"
+    # --quiet keeps stderr to that line; the run directory's progress.log has every phase of both processes
+    log = [line.split(" ", 1)[1] for line in (out / "progress.log").read_text().splitlines()]
+    assert [line.split(" ")[0] for line in log] == ["init:", "init", "compiled", "resumed", "init", "compiled"]
+    assert log[3] == f"resumed from epoch 3 of {EPOCHS}" and re.fullmatch(r"compiled in \d+\.\d s", log[5])
     summary = json.load(open(out / "summary.json"))
     assert summary["resumed_from_epoch"] == 3 and summary["epochs_run"] == EPOCHS - 3
     assert_same_run(out, straight)
