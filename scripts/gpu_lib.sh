@@ -28,9 +28,11 @@ last_epoch() {
   [ -f "$2" ] && grep -v -i -e warp -e settotalmass "$2" | tail -3
   python3 - "$3" <<'PY'
 import json, os, sys
-try:
+try:  # metrics.jsonl has rows from the first evaluated epoch on (eval_every), and may be there but empty
     rows = [json.loads(l) for l in open(os.path.join(sys.argv[1], "metrics.jsonl"))]
 except OSError:
+    rows = []
+if not rows:
     try:  # the trainer's phases (init, compile) with their times, --quiet too
         last = open(os.path.join(sys.argv[1], "progress.log")).read().splitlines()[-1]
     except (OSError, IndexError):
