@@ -20,12 +20,16 @@ from experiments.rundirs import Group, ReportError, _show  # noqa: E402
 
 ALGO_COLOURS = {"globex": "tab:blue", "pearl": "tab:orange"}
 VARIANT_STYLES = ("-", "--", ":", "-.")
+# Metrics with a range: their CI bands are clipped to it (a Student-t band over 3 seeds of a rate near 0 reaches
+# below 0).
+METRIC_RANGES = {"success_rate": (0.0, 1.0)}
 
 
 def curve(group: Group, metric: str = "adapt_return") -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """(env steps, mean, CI low, CI high) over the group's seeds at each epoch that every run evaluated.
 
-    The band is the Student-t 95% interval of each point; with one seed it collapses onto the mean.
+    The band is the Student-t 95% interval of each point; with one seed it collapses onto the mean. A metric of
+    METRIC_RANGES (success_rate) has its band clipped to its range.
     """
     per_run = [{r["epoch"]: r for r in run.rows} for run in group.runs]
     epochs = sorted(set.intersection(*(set(rows) for rows in per_run)))
@@ -36,7 +40,10 @@ def curve(group: Group, metric: str = "adapt_return") -> tuple[np.ndarray, np.nd
         mean.append(iv.estimate)
         low.append(iv.estimate if iv.low is None else iv.low)
         high.append(iv.estimate if iv.high is None else iv.high)
-    return tuple(np.asarray(v, dtype=float) for v in (x, mean, low, high))
+    x, mean, low, high = (np.asarray(v, dtype=float) for v in (x, mean, low, high))
+    if metric in METRIC_RANGES:
+        low, high = (np.clip(v, *METRIC_RANGES[metric]) for v in (low, high))
+    return x, mean, low, high
 
 
 def _colours(groups: list[Group]) -> dict[str, str]:

@@ -13,8 +13,9 @@ Runs (each seed and swept value of each directory) are grouped by env, algorithm
   of each group. Optional per-run statistics (adapt_return_chain, success_rate, ood.json's OOD return) get the
   same columns where every run of a group has them.
 - fig5_curves.png and .pdf (Fig. 5): per env, adapt_return against env steps, the mean over seeds with a 95% CI
-  band, one colour per algorithm; fig5_success_rate.png and .pdf the same for success_rate, for the groups whose
-  runs report it (envs with a success flag: MetaWorld), and no file where none does.
+  band, one colour per algorithm; fig5_success_rate.png and .pdf the same for success_rate (its band clipped to
+  [0, 1]), for the groups whose runs report it (envs with a success flag: MetaWorld), and no file where none
+  does.
 - Fig. 4, for each group whose run directories have an embeddings.npz (`experiments.evaluate --embeddings`):
   fig4_<env>_<group>_tsne (a t-SNE of each run's adapted z_g posterior means over its test tasks, coloured by the
   task parameter) and, where there is a local embedding (GLOBEX), fig4_<env>_<group>_local (each z_l dimension

@@ -373,6 +373,21 @@ def test_optional_columns_chain_success_and_ood(tiny_runs, tmp_path):
     assert "no ood_adapt_return column, since" in open(tmp_path / "out2" / "table.md").read()
 
 
+def test_success_rate_band_is_clipped_to_its_range(tiny_runs, tmp_path):
+    """A rate's Student-t band is cut at 0 and 1; the mean and the band inside the range are unchanged."""
+    from experiments.figures import curve
+    from experiments.rundirs import group_runs, load_run_dir
+
+    rates = {0: 0.0, 1: 0.3}  # by seed: the 2-seed band is 0.15 +- 1.9, past both ends
+    run = copy_run(tiny_runs["pearl"], str(tmp_path / "p"),
+                   row_extra=lambda row: {"success_rate": rates[row["seed"]]})
+    (group,) = group_runs(load_run_dir(run))
+    _, mean, low, high = curve(group, "success_rate")
+    assert np.all(mean == pytest.approx(0.15)) and np.all(low == 0.0) and np.all(high == 1.0)
+    _, mean_r, low_r, high_r = curve(group)  # adapt_return: not clipped
+    assert np.all(low_r < mean_r) and np.all(high_r > mean_r) and np.any(low_r < 0.0)
+
+
 def test_ablation_variants_are_labelled_by_what_they_change_and_each_tested(tiny_runs, tmp_path):
     """As the paper suite's point-robot groups: a main group, a c_mi sweep without the main value, and a
     local_prior variant; --vary names the set field, the swept one is a variant field by itself."""
