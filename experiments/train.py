@@ -473,7 +473,8 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         note(f"init took {init_s:.1f} s; compiling the epoch (read back from the compilation cache when this "
              "program ran before)")
         compile_s = exp.compile(states)
-        note(f"compiled in {compile_s:.1f} s")
+        note(f"compiled in {compile_s:.1f} s (tracing and lowering {exp.lower_s:.1f} s, XLA "
+             f"{compile_s - exp.lower_s:.1f} s)")
     log = MetricsLog(out, [k for k, _ in exp.specs[0].swept], purge_step)
     bar = tqdm(total=cfg.epochs, initial=start, desc=f"{cfg.algo}/{cfg.env}", disable=args.quiet,
                bar_format="{desc}: epoch {n_fmt}/{total_fmt} |{bar:20}| [{elapsed}, ETA {remaining}{postfix}]")
@@ -529,7 +530,7 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
 
     summary = write_summary(exp, out, preset, states, rows_all, dict(
         resumed_from_epoch=start if args.resume is not None else None, epochs_run=len(epoch_times),
-        init_s=round(init_s, 2), compile_s=round(compile_s, 2),
+        init_s=round(init_s, 2), compile_s=round(compile_s, 2), lower_s=round(exp.lower_s, 2),
         epoch_s=round(float(np.mean(epoch_times[1:] or epoch_times)), 3) if epoch_times else None,
         train_loop_s=round(time.perf_counter() - t_loop, 2),
         wall_s=round(wall_before + time.perf_counter() - t_start, 2)))

@@ -230,7 +230,7 @@ class Experiment:
         self.hyper = self._put(_stack([self.algorithm.hyper.from_config(cfg, dict(s.swept)) for s in specs]))
         self.trace_count = 0
         self._compiled: Callable | None = None
-        self.compile_s = 0.0
+        self.compile_s = self.lower_s = 0.0
         batched_epoch = self.over_runs(self.trainer.epoch, (0, 0, None))
 
         def epoch(states, hypers, epoch_idx):
@@ -342,16 +342,24 @@ class Experiment:
         return need
 
     def compile(self, states: TrainState) -> float:
-        """Compile the epoch (and the chained evaluation) once, ahead of time. Returns the compile seconds."""
+        """Compile the epoch (and the chained evaluation) once, ahead of time. Returns the compile seconds.
+
+        `lower_s` is the part of them spent tracing and lowering to StableHLO (in Python, and never cached); the
+        rest is XLA's compile, or its read from the persistent compilation cache.
+        """
         if self._compiled is None:
             t0 = time.perf_counter()
             # Lowered against explicit placements, not the arrays' own: init's arrays are uncommitted and
             # restored ones committed, and the two lower to different programs with different float results.
-            self._compiled = self._epoch.lower(self.placed(states), self.hyper, jnp.int32(0)).compile()
+            lowered = self._epoch.lower(self.placed(states), self.hyper, jnp.int32(0))
+            self.lower_s = time.perf_counter() - t0
+            self._compiled = lowered.compile()
             if self._chain is not None:
-                self._chain_compiled = self._chain.lower(
-                    self.placed(states.params), self.placed(states.test_tasks), self.chain_keys, jnp.int32(0)
-                ).compile()
+                t1 = time.perf_counter()
+                lowered = self._chain.lower(
+                    self.placed(states.params), self.placed(states.test_tasks), self.chain_keys, jnp.int32(0))
+                self.lower_s += time.perf_counter() - t1
+                self._chain_compiled = lowered.compile()
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 

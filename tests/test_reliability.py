@@ -134,7 +134,10 @@ def test_stop_then_resume_equals_the_uninterrupted_run(straight, tmp_path, capsy
     # --quiet keeps stderr to that line; the run directory's progress.log has every phase of both processes
     log = [line.split(" ", 1)[1] for line in (out / "progress.log").read_text().splitlines()]
     assert [line.split(" ")[0] for line in log] == ["init:", "init", "compiled", "resumed", "init", "compiled"]
-    assert log[3] == f"resumed from epoch 3 of {EPOCHS}" and re.fullmatch(r"compiled in \d+\.\d s", log[5])
+    compiled = r"compiled in (\d+\.\d) s \(tracing and lowering (\d+\.\d) s, XLA \d+\.\d s\)"
+    assert log[3] == f"resumed from epoch 3 of {EPOCHS}" and re.fullmatch(compiled, log[5])
+    total, lowering = map(float, re.fullmatch(compiled, log[5]).groups())
+    assert 0.0 < lowering <= total + 0.1
     summary = json.load(open(out / "summary.json"))
     assert summary["resumed_from_epoch"] == 3 and summary["epochs_run"] == EPOCHS - 3
     assert_same_run(out, straight)
