@@ -374,7 +374,7 @@ def test_optional_columns_chain_success_and_ood(tiny_runs, tmp_path):
 
 
 def test_success_rate_band_is_clipped_to_its_range(tiny_runs, tmp_path):
-    """A rate's Student-t band is cut at 0 and 1; the mean and the band inside the range are unchanged."""
+    """A rate's Student-t band is cut at 0 and 1, its mean unchanged; adapt_return's band is not cut."""
     from experiments.figures import curve
     from experiments.rundirs import group_runs, load_run_dir
 
