@@ -453,9 +453,9 @@ def sawyer_inputs(env, n: int, seed: int):
 
 
 def sawyer_native(env, opts, rand_vecs, actions, seed: int, draw):
-    from envs.metaworld import native_episode, sawyer_model
+    from envs.metaworld import native_episode
 
-    m = sawyer_model(env.xml, opts)
+    m = type(env).load_model(opts)
     out = []
     for e, (rv, acts) in enumerate(zip(rand_vecs, actions)):
         noise = None

@@ -349,17 +349,19 @@ class Experiment:
         """
         if self._compiled is None:
             t0 = time.perf_counter()
+
+            def build(fn, *args):
+                t = time.perf_counter()
+                lowered = fn.lower(*args)
+                self.lower_s += time.perf_counter() - t
+                return lowered.compile()
+
             # Lowered against explicit placements, not the arrays' own: init's arrays are uncommitted and
             # restored ones committed, and the two lower to different programs with different float results.
-            lowered = self._epoch.lower(self.placed(states), self.hyper, jnp.int32(0))
-            self.lower_s = time.perf_counter() - t0
-            self._compiled = lowered.compile()
+            self._compiled = build(self._epoch, self.placed(states), self.hyper, jnp.int32(0))
             if self._chain is not None:
-                t1 = time.perf_counter()
-                lowered = self._chain.lower(
-                    self.placed(states.params), self.placed(states.test_tasks), self.chain_keys, jnp.int32(0))
-                self.lower_s += time.perf_counter() - t1
-                self._chain_compiled = lowered.compile()
+                self._chain_compiled = build(self._chain, self.placed(states.params), self.placed(states.test_tasks),
+                                             self.chain_keys, jnp.int32(0))
             self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
