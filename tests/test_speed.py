@@ -445,7 +445,10 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     lo, hi = (mb / 1e3 / ((float(text) + d) / 4) if float(text) + d > 0 else float("inf") for d in (half, -half))
     assert lo - 0.05 <= float(gbs) <= hi + 0.05, (gbs, text, lo, hi)
     assert float(row["% of HBM"]) == pytest.approx(100 * float(gbs) / 100, rel=0.05, abs=0.05)
-    assert float(row["rollout ms/seq step"]) == pytest.approx(1e3 * float(row["rollout s"]) / 40, rel=0.05)
+    # both printed rounded (a rollout of a few ms shows as 0.006 s): the figure lies between its two ends' values
+    text, ms = row["rollout s"], row["rollout ms/seq step"]
+    half, half_ms = (0.5 * 10.0 ** -(len(t.partition(".")[2])) for t in (text, ms))
+    assert 1e3 * (float(text) - half) / 40 - half_ms <= float(ms) <= 1e3 * (float(text) + half) / 40 + half_ms
     # the floor at the rollout's batch: seeds x B episodes side by side in a pass (tiny: max(2 + 2 x 2, 2 + 2))
     assert floors == [6] and row["floor ms/step (batch)"] == "0.500 (6)"
     assert float(row["rollout / floor"]) == pytest.approx(float(row["rollout ms/seq step"]) / 0.5, rel=0.05,
