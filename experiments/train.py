@@ -388,14 +388,16 @@ def setup(args):
 
 def run_record(exp, preset: str, argv) -> dict:
     """config.json: the config, runs, seeds and sweep, and what it ran with (command, versions, git, device and
-    the number of devices the first process sharded the runs over; a resume may use another)."""
+    the number of devices the first process sharded the runs over; a resume may use another), and the process's
+    XLA_FLAGS (they change the compiled program's speed, not what it computes)."""
     import jax
 
     specs = exp.specs
     return dict(config=exp.cfg.to_dict(), runs=[s.as_dict() for s in specs], preset=preset,
                 seeds=list(dict.fromkeys(s.seed for s in specs)), sweep=exp.sweep,
                 command=["python", "-m", "experiments.train", *argv], versions=versions(), git=git_record(),
-                device=str(jax.devices()[0].device_kind), devices=exp.devices)
+                device=str(jax.devices()[0].device_kind), devices=exp.devices,
+                xla_flags=os.environ.get("XLA_FLAGS", ""))
 
 
 def train(args, argv) -> int:

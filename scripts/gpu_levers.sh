@@ -8,17 +8,27 @@
 #   DTYPES=float32 XLA_SETS="|--xla_gpu_enable_command_buffer=+WHILE,+CONDITIONAL|--xla_gpu_graph_min_graph_size=1" \
 #     bash scripts/gpu_levers.sh                                # command buffers (CUDA graphs) for the step loop:
 #                                                               # the step is about 315 kernels, launch-bound at 1 seed
+#   ROWS="bfloat16;|bfloat16;--xla_gpu_triton_gemm_any=true" PHASES=rollout,train SEEDS=5 bash scripts/gpu_levers.sh
+#                                                               # explicit rows (dtype;XLA flags), the rollout too
+# PHASES (train) picks the phases timed; NO_FLOOR=1 skips the rollout's raw mjx.step floor; LIMIT (240) bounds a row.
 set -u
 OUT=${1:-${OUT:-runs/gpu}}; mkdir -p "$OUT"
 source scripts/gpu_env.sh || exit 1
 SEEDS=${SEEDS:-1,5}
-IFS='|' read -r -a sets <<< "${XLA_SETS-}"; [ ${#sets[@]} -gt 0 ] || sets=("")
-for dt in ${DTYPES:-float32 bfloat16}; do
-  for i in "${!sets[@]}"; do
-    flags=${sets[$i]}
-    echo "== compute_dtype=$dt, XLA_FLAGS='$flags'"
-    XLA_FLAGS="$flags" timeout "${LIMIT:-240}" python3 -m experiments.speed trainer --env cheetah-vel --seeds "$SEEDS" \
-      --phases train --no-fused --repeats 2 --set matmul_precision=high --set compute_dtype="$dt" \
-      --out "$OUT/train-$dt-flags$i.md" 2>&1 | grep -v -i warn | tail -12
-  done
+floor=(); [ -n "${NO_FLOOR:-}" ] && floor=(--no-floor)
+rows=()
+if [ -n "${ROWS:-}" ]; then
+  IFS='|' read -r -a rows <<< "$ROWS"
+else
+  IFS='|' read -r -a sets <<< "${XLA_SETS-}"; [ ${#sets[@]} -gt 0 ] || sets=("")
+  for dt in ${DTYPES:-float32 bfloat16}; do for f in "${sets[@]}"; do rows+=("$dt;$f"); done; done
+fi
+for i in "${!rows[@]}"; do
+  dt=${rows[$i]%%;*}; flags=${rows[$i]#*;}
+  echo "== row $i: compute_dtype=$dt, XLA_FLAGS='$flags'"
+  s=$(date +%s)
+  XLA_FLAGS="$flags" timeout "${LIMIT:-240}" python3 -m experiments.speed trainer --env cheetah-vel --seeds "$SEEDS" \
+    --phases "${PHASES:-train}" --no-fused --repeats 2 --set matmul_precision=high --set compute_dtype="$dt" \
+    "${floor[@]}" --out "$OUT/levers-row$i.md" 2>&1 | grep -v -i warn | tail -14
+  echo "row $i: wall $(( $(date +%s) - s )) s"
 done

@@ -128,11 +128,14 @@ def test_config_file_repeats_a_run_and_its_flags_override_it(swept_run, tmp_path
         assert "config" in capsys.readouterr().err
 
 
-def test_print_config_resolves_preset_and_flags(capsys):
+def test_print_config_resolves_preset_and_flags(capsys, monkeypatch):
+    # the process's XLA_FLAGS are part of the record (read when the record is made; jax has started already)
+    monkeypatch.setenv("XLA_FLAGS", "--xla_gpu_graph_min_graph_size=1")
     assert main(["--env", "cheetah-vel", "--preset", "paper", "--set", "c_mi=0.05", "--print-config"]) == 0
     printed = json.loads(capsys.readouterr().out)
     assert printed["config"]["grad_steps_per_epoch"] == 2000 and printed["config"]["c_mi"] == 0.05
     assert printed["preset"] == "paper" and printed["runs"] == [{"seed": 0}]
+    assert printed["xla_flags"] == "--xla_gpu_graph_min_graph_size=1"
 
 
 def test_list_fields_documents_every_field_with_each_preset_and_its_kind(capsys):
