@@ -6,8 +6,8 @@
 #   STOP=145 bash scripts/gpu_wholerun.sh   # next call on the same warm machine: --resume to epoch 145
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
-# RUN_NAME (cv-whole) names the GPU run's directory and GPU_SEEDS (0) its seeds; GPU_SET adds flags to a fresh
-# GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5),
+# RUN_NAME (cv-whole) names the GPU run's directory, GPU_ALGO (globex) its algorithm and GPU_SEEDS (0) its seeds;
+# GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5),
 # CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change the defaults, for
 # a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
@@ -34,7 +34,7 @@ if [ -d "$RUN/checkpoints" ]; then
   gpu_cmd=(python -u -m experiments.train --resume "$RUN" "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
   delay=${CPU_DELAY:-40}
 else
-  gpu_cmd=(python -u -m experiments.train --env "$GPU_ENV" --algo globex --preset "$GPU_PRESET" --seeds "${GPU_SEEDS:-0}" --out "$RUN"
+  gpu_cmd=(python -u -m experiments.train --env "$GPU_ENV" --algo "${GPU_ALGO:-globex}" --preset "$GPU_PRESET" --seeds "${GPU_SEEDS:-0}" --out "$RUN"
            --overwrite ${GPU_SET:-} "${stop_flag[@]}" --compile-cache "$CACHE" --quiet)
   delay=${CPU_DELAY:-170}
 fi
