@@ -140,6 +140,9 @@ class Config:
     max_to_keep: int = 3
     matmul_precision: str = "highest"
     compute_dtype: str = "float32"
+    # round the hidden widths of the MLPs, policy and critics up to a multiple of this, with the extra units held
+    # at exactly zero (globex_jax/networks.py); 0 = off
+    pad_hidden_to: int = 0
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -509,7 +512,11 @@ def validate(cfg: Config, env: Any) -> None:
         bad("local_segment", f"must be in [0, {H}] (0: the episode length {H}), got {cfg.local_segment}")
     if cfg.local_encoder == "mlp" and cfg.local_segment != 0:
         bad("local_segment", "only local_encoder=gru samples context segments; leave it 0 with mlp")
+    if isinstance(cfg.pad_hidden_to, bool) or not isinstance(cfg.pad_hidden_to, int) or cfg.pad_hidden_to < 0:
+        bad("pad_hidden_to", f"expected an integer >= 0 (0: off), got {cfg.pad_hidden_to!r}")
     if metacure:
+        if cfg.pad_hidden_to:
+            bad("pad_hidden_to", f"{cfg.algo}'s networks are not padded; leave it 0")
         _validate_metacure(cfg, env, bad)
         return
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
@@ -639,6 +646,9 @@ FIELD_DOCS: dict[str, str] = {
                         "default",
     "compute_dtype": "dtype of activations and matmul inputs: float32 (the default) or bfloat16; parameters and "
                      "optimiser states stay float32",
+    "pad_hidden_to": "speed only: round every MLP, policy and critic hidden width up to a multiple of this (e.g. "
+                     "8: 300 -> 304), the extra units held at exactly zero, so the function learnt is the same; "
+                     "0 (the default) = off; GLOBEX and PEARL (not the GRU encoder)",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

@@ -5,6 +5,14 @@ Every module works on any leading batch shape: inputs are [..., features].
 `dtype` is the compute dtype (config field `compute_dtype`): the dtype of the activations and of the matmul
 inputs. Parameters are float32 whatever it is (flax's `param_dtype`), so the optimiser's states and updates stay
 float32, and every module returns float32, so the losses are computed in float32.
+
+`pad_to` (config field `pad_hidden_to`; 0 = off) rounds every hidden width of the MLPs, the policy and the
+critics up to a multiple of it, e.g. 300 -> 304 (bfloat16 rows of 16-byte multiples) or 320. The extra units are
+inert: their kernel columns in and rows out and their biases start at zero, so their activations are
+relu(0) = 0, every gradient reaching those weights is 0 (a zero input row, or a zero upstream weight), and Adam
+leaves a parameter whose gradient has always been zero at zero. The real block of each kernel is drawn with the
+unpadded shape from the same key, so a padded network starts from the unpadded one's values and computes the same
+function; only the matmuls' shapes (and their reduction order) change. The GRU encoder is never padded.
 """
 
 from __future__ import annotations
@@ -23,18 +31,48 @@ VAR_FLOOR = 1e-7
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
 
+def padded(width: int, pad_to: int) -> int:
+    """width rounded up to a multiple of pad_to (0: unchanged)."""
+    return -(-width // pad_to) * pad_to if pad_to else width
+
+
+def padded_init(base, fan_in: int, fan_out: int):
+    """A kernel initialiser that draws base's [fan_in, fan_out] kernel and zero-pads it to the asked shape."""
+
+    def init(key, shape, dtype=jnp.float32):
+        real = base(key, (fan_in, fan_out), dtype)
+        return jnp.pad(real, ((0, shape[0] - fan_in), (0, shape[1] - fan_out)))
+
+    return init
+
+
+def dense_stack(x, hidden, kernel_init, dtype, pad_to):
+    """The ReLU hidden layers of an MLP, each width padded to pad_to; returns (activations, real width)."""
+    fan_in = x.shape[-1]
+    for width in hidden:
+        init = padded_init(kernel_init, fan_in, width) if pad_to else kernel_init
+        x = nn.relu(nn.Dense(padded(width, pad_to), kernel_init=init, bias_init=zeros, dtype=dtype)(x))
+        fan_in = width
+    return x, fan_in
+
+
+def dense_out(x, width, fan_in, kernel_init, dtype, pad_to):
+    """An output layer of `width` units on (possibly padded) inputs of real width fan_in."""
+    init = padded_init(kernel_init, fan_in, width) if pad_to else kernel_init
+    return nn.Dense(width, kernel_init=init, bias_init=zeros, dtype=dtype)(x).astype(jnp.float32)
+
+
 class MLP(nn.Module):
     hidden: Sequence[int]
     out: int
     kernel_init: nn.initializers.Initializer = xavier_normal
     dtype: Any = jnp.float32
+    pad_to: int = 0
 
     @nn.compact
     def __call__(self, x):
-        dense = lambda w: nn.Dense(w, kernel_init=self.kernel_init, bias_init=zeros, dtype=self.dtype)  # noqa: E731
-        for width in self.hidden:
-            x = nn.relu(dense(width)(x))
-        return dense(self.out)(x).astype(jnp.float32)
+        x, fan_in = dense_stack(x, self.hidden, self.kernel_init, self.dtype, self.pad_to)
+        return dense_out(x, self.out, fan_in, self.kernel_init, self.dtype, self.pad_to)
 
 
 class GaussianEncoder(nn.Module):
@@ -43,10 +81,11 @@ class GaussianEncoder(nn.Module):
     hidden: Sequence[int]
     latent_dim: int
     dtype: Any = jnp.float32
+    pad_to: int = 0
 
     @nn.compact
     def __call__(self, c):
-        h = MLP(self.hidden, 2 * self.latent_dim, dtype=self.dtype)(c)
+        h = MLP(self.hidden, 2 * self.latent_dim, dtype=self.dtype, pad_to=self.pad_to)(c)
         mu, raw = jnp.split(h, 2, axis=-1)
         return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
 
@@ -115,14 +154,13 @@ class Policy(nn.Module):
     hidden: Sequence[int]
     action_size: int
     dtype: Any = jnp.float32
+    pad_to: int = 0
 
     @nn.compact
     def __call__(self, x):
-        dense = lambda w: nn.Dense(w, kernel_init=xavier_uniform, bias_init=zeros, dtype=self.dtype)  # noqa: E731
-        for width in self.hidden:
-            x = nn.relu(dense(width)(x))
-        mean = dense(self.action_size)(x).astype(jnp.float32)
-        log_std = dense(self.action_size)(x).astype(jnp.float32)
+        x, fan_in = dense_stack(x, self.hidden, xavier_uniform, self.dtype, self.pad_to)
+        mean = dense_out(x, self.action_size, fan_in, xavier_uniform, self.dtype, self.pad_to)
+        log_std = dense_out(x, self.action_size, fan_in, xavier_uniform, self.dtype, self.pad_to)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
@@ -131,10 +169,11 @@ class Scalar(nn.Module):
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
+    pad_to: int = 0
 
     @nn.compact
     def __call__(self, x):
-        return MLP(self.hidden, 1, dtype=self.dtype)(x)[..., 0]
+        return MLP(self.hidden, 1, dtype=self.dtype, pad_to=self.pad_to)(x)[..., 0]
 
 
 class Networks:
@@ -143,18 +182,19 @@ class Networks:
     def __init__(self, cfg, obs_size: int, action_size: int, context_size: int):
         L = cfg.latent_dim
         dt = jnp.dtype(cfg.compute_dtype)
+        pad = cfg.pad_hidden_to
         self.globex = cfg.algo == "globex"
         # The recurrent local encoder, and the width of its state (0: none, the MLP encoder or PEARL).
         self.gru = self.globex and cfg.local_encoder == "gru"
         self.hidden_size = cfg.encoder_hidden[-1] if self.gru else 0
-        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt)
+        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt, pad_to=pad)
         self.enc_l = GRUEncoder(cfg.encoder_hidden, L, dtype=dt) if self.gru else GaussianEncoder(
-            cfg.encoder_hidden, L, dtype=dt)
-        self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt)
+            cfg.encoder_hidden, L, dtype=dt, pad_to=pad)
+        self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt, pad_to=pad)
         self.club = ClubNet(cfg.club_hidden, L, dtype=dt)
-        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt)
-        self.q = Scalar(cfg.rl_hidden, dtype=dt)
-        self.v = Scalar(cfg.rl_hidden, dtype=dt)
+        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt, pad_to=pad)
+        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad)
+        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad)
         self.obs_size, self.action_size, self.context_size = obs_size, action_size, context_size
         zg = L if cfg.sample_global_embedding else 2 * L
         zl = (L if cfg.sample_local_embedding else 2 * L) if self.globex else 0

@@ -10,6 +10,7 @@
 #                                                               # the step is about 315 kernels, launch-bound at 1 seed
 #   ROWS="bfloat16;|bfloat16;--xla_gpu_triton_gemm_any=true" PHASES=rollout,train SEEDS=5 bash scripts/gpu_levers.sh
 #                                                               # explicit rows (dtype;XLA flags), the rollout too
+#   ROWS="bfloat16;;--set pad_hidden_to=8" ...                  # a row's third field: more trainer flags
 # PHASES (train) picks the phases timed; NO_FLOOR=1 skips the rollout's raw mjx.step floor; LIMIT (240) bounds a row.
 set -u
 OUT=${1:-${OUT:-runs/gpu}}; mkdir -p "$OUT"
@@ -24,11 +25,11 @@ else
   for dt in ${DTYPES:-float32 bfloat16}; do for f in "${sets[@]}"; do rows+=("$dt;$f"); done; done
 fi
 for i in "${!rows[@]}"; do
-  dt=${rows[$i]%%;*}; flags=${rows[$i]#*;}
-  echo "== row $i: compute_dtype=$dt, XLA_FLAGS='$flags'"
+  IFS=';' read -r dt flags more <<< "${rows[$i]}"
+  echo "== row $i: compute_dtype=$dt, XLA_FLAGS='$flags', more: '$more'"
   s=$(date +%s)
   XLA_FLAGS="$flags" timeout "${LIMIT:-240}" python3 -m experiments.speed trainer --env cheetah-vel --seeds "$SEEDS" \
     --phases "${PHASES:-train}" --no-fused --repeats 2 --set matmul_precision=high --set compute_dtype="$dt" \
-    "${floor[@]}" --out "$OUT/levers-row$i.md" 2>&1 | grep -v -i warn | tail -14
+    $more "${floor[@]}" --out "$OUT/levers-row$i.md" 2>&1 | grep -v -i warn | tail -14
   echo "row $i: wall $(( $(date +%s) - s )) s"
 done

@@ -29,7 +29,7 @@ for i, row in enumerate(rows):
     t = float(vals[head.index("rollout s")]) + float(vals[head.index("train s")])
     print(f"row {i} ({row}): rollout + train {t:.3f} s", file=sys.stderr)
     if best is None or t < best[0]:
-        best = (t, row.split(";", 1)[1])
+        best = (t, row.split(";")[1])
 print(best[1] if best else "")
 PY
 fi
