@@ -15,7 +15,7 @@ source scripts/gpu_lib.sh
 ENV=${ENV:-cheetah-vel}; PRESET=${PRESET:-paper}; EPOCHS=${EPOCHS:-50}; SEEDS=${SEEDS:-0,1,2,3,4}; LIMIT=${LIMIT:-520}
 RUNS=runs/parity; CACHE=runs/xla-cache; mkdir -p "$RUNS"
 # NAME=FLAGS items separated by ';'; the first is the reference.
-SETTINGS=${SETTINGS:-"highest=--set matmul_precision=highest;bf16=--set matmul_precision=high --set compute_dtype=bfloat16"}
+SETTINGS=${SETTINGS:-"highest=--set matmul_precision=highest;bf16pad=--set matmul_precision=high --set compute_dtype=bfloat16 --set pad_hidden_to=64"}
 IFS=';' read -r -a items <<< "$SETTINGS"
 names=(); for item in "${items[@]}"; do names+=("${item%%=*}"); done
 N=${#names[@]}; t0=$(date +%s)
@@ -36,7 +36,7 @@ wait_runs
 echo "all stopped at $(( $(date +%s) - t0 )) s" | tee -a "$OUT/parity.log"
 for name in "${names[@]}"; do last_epoch "$name" "$OUT/parity-$name.log" "$RUNS/$ENV-$name"; done
 for name in "${names[@]:1}"; do
-  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field matmul_precision,compute_dtype \
+  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field matmul_precision,compute_dtype,pad_hidden_to \
     --epochs "$EPOCHS" --out "$OUT/parity-$ENV-$name" 2>&1 | tail -14
 done
 dirs=(); for name in "${names[@]}"; do dirs+=("$RUNS/$ENV-$name"); done
