@@ -214,8 +214,18 @@ def versions() -> str:
 
 
 def git_commit() -> str:
-    """HEAD's short hash, with +dirty when tracked files have uncommitted changes."""
+    """HEAD's short hash, with +dirty when tracked files have uncommitted changes.
 
+    A copy of a checkout whose git metadata is not its own (a GPU machine's, scripts/gpu_stamp.sh) names its
+    source commit in GLOBEX_SOURCE_COMMIT, which is reported instead, with what git says there beside it.
+    """
+    source = os.environ.get("GLOBEX_SOURCE_COMMIT", "").strip()
+    if source:
+        return f"{source} (GLOBEX_SOURCE_COMMIT; git here: {_git_head()})"
+    return _git_head()
+
+
+def _git_head() -> str:
     def git(*cmd):
         return subprocess.run(["git", *cmd], capture_output=True, text=True, check=True).stdout.strip()
 

@@ -138,7 +138,8 @@ def versions() -> dict:
 
 
 def git_record() -> dict:
-    """The checkout's commit and whether tracked files differ from it; nulls outside a git checkout."""
+    """The checkout's commit and whether tracked files differ from it; nulls outside a git checkout; and
+    GLOBEX_SOURCE_COMMIT as `source_commit` where it is set."""
     import subprocess
 
     root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
@@ -152,7 +153,11 @@ def git_record() -> dict:
 
     commit = git("rev-parse", "HEAD")
     status = git("status", "--porcelain", "--untracked-files=no")
-    return dict(commit=commit.strip() if commit else None, dirty=bool(status.strip()) if status is not None else None)
+    record = dict(commit=commit.strip() if commit else None,
+                  dirty=bool(status.strip()) if status is not None else None)
+    # a copy whose git metadata is not its own names the commit it was made from (scripts/gpu_stamp.sh)
+    source = os.environ.get("GLOBEX_SOURCE_COMMIT", "").strip()
+    return dict(record, source_commit=source) if source else record
 
 
 def load_run(run_dir: str):

@@ -143,6 +143,18 @@ def test_versions_line_records_xla_flags(monkeypatch):
     assert speed.versions().endswith("XLA_FLAGS `--xla_gpu_autotune_level=0`")
 
 
+def test_tables_name_the_source_commit_of_a_copy(monkeypatch):
+    """A GPU machine's copy reports the commit stamped before the call (scripts/gpu_stamp.sh), not its own git's."""
+    from experiments.train import git_record
+
+    monkeypatch.delenv("GLOBEX_SOURCE_COMMIT", raising=False)
+    here = speed.git_commit()
+    assert "GLOBEX_SOURCE_COMMIT" not in here and "source_commit" not in git_record()
+    monkeypatch.setenv("GLOBEX_SOURCE_COMMIT", "abc1234+dirty")
+    assert speed.git_commit() == f"abc1234+dirty (GLOBEX_SOURCE_COMMIT; git here: {here})"
+    assert git_record()["source_commit"] == "abc1234+dirty"
+
+
 def _event(pid, name, hlo_op, ts, dur):
     return dict(ph="X", pid=pid, tid=1, name=name, ts=ts, dur=dur, args=dict(hlo_op=hlo_op))
 
