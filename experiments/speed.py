@@ -32,7 +32,7 @@ Triton matmuls, and of a lowered module it can be empty), against two matmul
 ceilings measured in
 the same process at the run's matmul_precision and compute_dtype (bfloat16
 inputs and result where compute_dtype is bfloat16): an N^3 matmul, and the
-step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300]; the
+step's own widest shape, e.g. [seeds, 4096, 300] x [seeds, 300, 300] (320 with pad_hidden_to=64); the
 train step's HBM bytes (all seeds, one gradient step), achieved GB/s over the
 measured step time (train s / grad_steps_per_epoch) and the fraction of an HBM
 bandwidth (`--hbm-gbs`; 3350 GB/s, an H100's, by default, 4800 on an H200, none
@@ -1102,6 +1102,7 @@ def _num(x: float, spec: str, none: str = "n/a") -> str:
 
 def run_trainer(args) -> int:
     from globex_jax.algos import make_trainer
+    from globex_jax.networks import padded
 
     counts = parse_counts(args.seeds)
     phases = tuple(p for p in args.phases.split(",") if p)
@@ -1118,7 +1119,7 @@ def run_trainer(args) -> int:
     if args.hbm_gbs is not None and not args.hbm_gbs > 0:
         raise ValueError(f"--hbm-gbs: a positive bandwidth in GB/s, got {args.hbm_gbs}")
     prec, dtype = cfg.matmul_precision, cfg.compute_dtype
-    widest = max(cfg.rl_hidden)
+    widest = padded(max(cfg.rl_hidden), cfg.pad_hidden_to)  # the matmuls' own width, padded or not
     rows_step = cfg.meta_batch * cfg.batch_size
     once = (loop_body_counted_once(compiled=False), loop_body_counted_once(compiled=True),
             loop_body_counted_once(compiled=True, key="bytes accessed"))

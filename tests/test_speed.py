@@ -426,10 +426,10 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     """Point robot, tiny, bfloat16: the ceilings are measured at the run's compute dtype, and the row has the
     train step's HBM bytes (XLA's and the HLO count), GB/s and % of --hbm-gbs, and the rollout's ms per
     sequential step against the floor at its batch (a stand-in floor: the MJX one compiles for minutes here)."""
-    dtypes, floors = [], []
+    dtypes, floors, shapes = [], [], []
     ceiling = speed.matmul_ceiling
     monkeypatch.setattr(speed, "matmul_ceiling", lambda shape, prec, dtype="float32", repeats=5: (
-        dtypes.append(dtype), ceiling(shape, prec, dtype, repeats=1))[1])
+        dtypes.append(dtype), shapes.append(shape), ceiling(shape, prec, dtype, repeats=1))[2])
 
     class Floor:  # the raw mjx.step floor's plumbing, without an MJX compile on the CPU
         best_ms = 0.5
@@ -441,9 +441,12 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     monkeypatch.setitem(speed.MJX_ENVS, "point-robot", "as if an MJX robot")
     assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", "1", "--no-fused",
                        "--repeats", "1", "--ceiling-size", "64", "--hbm-gbs", "100",
-                       "--set", "grad_steps_per_epoch=4", "--set", "compute_dtype=bfloat16"]) == 0
+                       "--set", "grad_steps_per_epoch=4", "--set", "compute_dtype=bfloat16",
+                       "--set", "pad_hidden_to=24"]) == 0
     out = capsys.readouterr().out
     assert dtypes == ["bfloat16", "bfloat16"]
+    # the step-shape ceiling is taken at the matmuls' own (padded) width: tiny's rl_hidden 16 -> 24
+    assert shapes[1] == (1, 16, 24, 24) and "pad_hidden_to 24" in out
     row = _row(out)
     xla, hlo = (float(x) for x in row["HBM MB/step: XLA / HLO count"].split(" / "))
     assert xla > 0 and hlo > 0
