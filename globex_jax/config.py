@@ -143,6 +143,9 @@ class Config:
     # round the hidden widths of the MLPs, policy and critics up to a multiple of this, with the extra units held
     # at exactly zero (globex_jax/networks.py); 0 = off
     pad_hidden_to: int = 0
+    # compute the dense layers' gradient sums over the batch (bias and thin-output kernel gradients) as GEMMs
+    # (GemmDense, globex_jax/networks.py): the same parameters and function; False = flax's nn.Dense
+    gemm_reductions: bool = False
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -494,7 +497,7 @@ def validate(cfg: Config, env: Any) -> None:
         if getattr(cfg, name) not in allowed:
             bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
     for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding",
-                 "consider_dynamics", "pair_rl_with_context_rows"):
+                 "consider_dynamics", "pair_rl_with_context_rows", "gemm_reductions"):
         if not isinstance(getattr(cfg, name), bool):
             bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
     if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
@@ -517,6 +520,8 @@ def validate(cfg: Config, env: Any) -> None:
     if metacure:
         if cfg.pad_hidden_to:
             bad("pad_hidden_to", f"{cfg.algo}'s networks are not padded; leave it 0")
+        if cfg.gemm_reductions:
+            bad("gemm_reductions", f"{cfg.algo}'s networks do not use GemmDense; leave it false")
         _validate_metacure(cfg, env, bad)
         return
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
@@ -649,6 +654,10 @@ FIELD_DOCS: dict[str, str] = {
     "pad_hidden_to": "speed only: round every MLP, policy and critic hidden width up to a multiple of this (e.g. "
                      "8: 300 -> 304), the extra units held at exactly zero, so the function learnt is the same; "
                      "0 (the default) = off; GLOBEX and PEARL (not the GRU encoder)",
+    "gemm_reductions": "speed only: the dense layers' backward pass computes its sums over the batch rows (bias "
+                       "gradients, 1-wide outputs' kernel gradients) as GEMMs, which XLA's GPU reductions are "
+                       "slow at; the same parameters and sums, in another order; false (the default) = flax's "
+                       "nn.Dense; GLOBEX and PEARL (the GRU encoder's cell stays flax's)",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

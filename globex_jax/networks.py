@@ -13,15 +13,28 @@ relu(0) = 0, every gradient reaching those weights is 0 (a zero input row, or a 
 leaves a parameter whose gradient has always been zero at zero. The real block of each kernel is drawn with the
 unpadded shape from the same key, so a padded network starts from the unpadded one's values and computes the same
 function; only the matmuls' shapes (and their reduction order) change. The GRU encoder is never padded.
+
+`gemm` (config field `gemm_reductions`; False = off) builds every dense layer as `GemmDense` instead of flax's
+`nn.Dense`: the same parameters (names, shapes, float32 values from the same key) and the same function, with a
+custom backward pass that computes the gradients' sums over the batch rows as GEMMs. On the GPU, XLA lowers the
+bias gradient (dy summed over the rows) and the kernel gradient of a 1-wide output layer (a [K, R] x [R, 1] dot
+that it strength-reduces) to column reductions over the batch axis, which run far below memory speed (an H200
+profile: about 5x their memory time at [seeds, 4096, 320]); here they are dots XLA keeps as GEMMs: ones [8, R] x
+dy [R, N] for the bias, and thin outputs zero-padded to 8 columns. Numerically they are the same sums; only the
+summation order changes. The MLPs, the policy, the critics, the vCLUB net and the GRU encoder's trunk and head
+use it; the GRU cell stays flax's.
 """
 
 from __future__ import annotations
 
+import itertools
 from typing import Any, Sequence
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+from flax.linen.dtypes import promote_dtype
+from flax.linen.linear import default_kernel_init
 
 xavier_normal = nn.initializers.xavier_normal()
 xavier_uniform = nn.initializers.xavier_uniform()
@@ -30,6 +43,85 @@ zeros = nn.initializers.zeros
 VAR_FLOOR = 1e-7
 LOG_STD_MIN, LOG_STD_MAX = -20.0, 2.0
 
+
+# ---- GemmDense: nn.Dense with its batch-axis reductions as GEMMs -----------------------------------------
+
+# Output widths below this are zero-padded to it in the matmuls, so XLA keeps them GEMMs.
+GEMM_MIN_WIDTH = 8
+
+
+def _pad_cols(a, width: int):
+    """a [..., N] zero-padded to [..., width] (N <= width)."""
+    return jnp.pad(a, [(0, 0)] * (a.ndim - 1) + [(0, width - a.shape[-1])])
+
+
+def _thin(a):
+    """a [..., N] padded to GEMM_MIN_WIDTH columns when N is below it, else a."""
+    return _pad_cols(a, GEMM_MIN_WIDTH) if a.shape[-1] < GEMM_MIN_WIDTH else a
+
+
+def _dot(a, b, contract):
+    """lax.dot_general contracting a's axis contract[0] with b's contract[1], at the default precision."""
+    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=None)
+
+
+def _gemm_dense_fwd(x, kernel, bias):
+    n = kernel.shape[1]
+    y = _dot(x, _thin(kernel), (x.ndim - 1, 0))[..., :n]
+    return y + bias, (x, kernel)
+
+
+def _gemm_dense_bwd(res, dy):
+    x, kernel = res
+    k, n = kernel.shape
+    x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K], [R, max(N, 8)]
+    dx = _dot(dy, kernel, (dy.ndim - 1, 1))  # [..., K]
+    dkernel = _dot(x2, dy2, (0, 0))[:, :n]  # x2.T @ dy2: [K, N]
+    # The barrier hides that the operand is a constant, so XLA cannot simplify the dot back into a reduce.
+    ones = jax.lax.optimization_barrier(jnp.ones((GEMM_MIN_WIDTH, x2.shape[0]), dy.dtype))
+    dbias = _dot(ones, dy2, (1, 0))[0, :n]  # the column sums of dy2 [N]
+    return dx, dkernel, dbias
+
+
+@jax.custom_vjp
+def gemm_dense(x, kernel, bias):
+    """x [..., K] @ kernel [K, N] + bias [N], one dtype throughout; the backward pass's sums over the rows of x
+    (the kernel and bias gradients) are GEMMs."""
+    return _gemm_dense_fwd(x, kernel, bias)[0]
+
+
+gemm_dense.defvjp(_gemm_dense_fwd, _gemm_dense_bwd)
+
+
+class GemmDense(nn.Module):
+    """A drop-in for `nn.Dense(features, kernel_init=..., bias_init=..., dtype=...)` whose product is
+    `gemm_dense`: the same parameters ("kernel" [in, out], "bias" [out], param_dtype, drawn by the same
+    initialiser calls in the same order), inputs and parameters promoted to `dtype` as nn.Dense does, the result in
+    that dtype."""
+
+    features: int
+    dtype: Any = None
+    param_dtype: Any = jnp.float32
+    kernel_init: nn.initializers.Initializer = default_kernel_init
+    bias_init: nn.initializers.Initializer = zeros
+
+    @nn.compact
+    def __call__(self, inputs):
+        shape = (jnp.shape(inputs)[-1], self.features)
+        kernel = self.param("kernel", self.kernel_init, shape, self.param_dtype)
+        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+        inputs, kernel, bias = promote_dtype(inputs, kernel, bias, dtype=self.dtype)
+        return gemm_dense(inputs, kernel, bias)
+
+
+def dense(features: int, kernel_init, dtype, gemm: bool, index: int):
+    """The index-th dense layer of a module: GemmDense (gemm) or nn.Dense, named as flax names the index-th
+    nn.Dense (Dense_<index>), so either gives the same parameter tree."""
+    cls = GemmDense if gemm else nn.Dense
+    return cls(features, kernel_init=kernel_init, bias_init=zeros, dtype=dtype, name=f"Dense_{index}")
+
+
+# ---- the modules -------------------------------------------------------------------------------------------
 
 def padded(width: int, pad_to: int) -> int:
     """width rounded up to a multiple of pad_to (0: unchanged)."""
@@ -46,20 +138,21 @@ def padded_init(base, fan_in: int, fan_out: int):
     return init
 
 
-def dense_stack(x, hidden, kernel_init, dtype, pad_to):
-    """The ReLU hidden layers of an MLP, each width padded to pad_to; returns (activations, real width)."""
+def dense_stack(x, hidden, kernel_init, dtype, pad_to, gemm=False):
+    """The ReLU hidden layers of an MLP (Dense_0 ... Dense_<len(hidden) - 1>), each width padded to pad_to;
+    returns (activations, real width)."""
     fan_in = x.shape[-1]
-    for width in hidden:
+    for i, width in enumerate(hidden):
         init = padded_init(kernel_init, fan_in, width) if pad_to else kernel_init
-        x = nn.relu(nn.Dense(padded(width, pad_to), kernel_init=init, bias_init=zeros, dtype=dtype)(x))
+        x = nn.relu(dense(padded(width, pad_to), init, dtype, gemm, i)(x))
         fan_in = width
     return x, fan_in
 
 
-def dense_out(x, width, fan_in, kernel_init, dtype, pad_to):
-    """An output layer of `width` units on (possibly padded) inputs of real width fan_in."""
+def dense_out(x, width, fan_in, kernel_init, dtype, pad_to, gemm, index):
+    """An output layer of `width` units (Dense_<index>) on (possibly padded) inputs of real width fan_in."""
     init = padded_init(kernel_init, fan_in, width) if pad_to else kernel_init
-    return nn.Dense(width, kernel_init=init, bias_init=zeros, dtype=dtype)(x).astype(jnp.float32)
+    return dense(width, init, dtype, gemm, index)(x).astype(jnp.float32)
 
 
 class MLP(nn.Module):
@@ -68,11 +161,13 @@ class MLP(nn.Module):
     kernel_init: nn.initializers.Initializer = xavier_normal
     dtype: Any = jnp.float32
     pad_to: int = 0
+    gemm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        x, fan_in = dense_stack(x, self.hidden, self.kernel_init, self.dtype, self.pad_to)
-        return dense_out(x, self.out, fan_in, self.kernel_init, self.dtype, self.pad_to)
+        x, fan_in = dense_stack(x, self.hidden, self.kernel_init, self.dtype, self.pad_to, self.gemm)
+        n = len(self.hidden)
+        return dense_out(x, self.out, fan_in, self.kernel_init, self.dtype, self.pad_to, self.gemm, n)
 
 
 class GaussianEncoder(nn.Module):
@@ -82,10 +177,11 @@ class GaussianEncoder(nn.Module):
     latent_dim: int
     dtype: Any = jnp.float32
     pad_to: int = 0
+    gemm: bool = False
 
     @nn.compact
     def __call__(self, c):
-        h = MLP(self.hidden, 2 * self.latent_dim, dtype=self.dtype, pad_to=self.pad_to)(c)
+        h = MLP(self.hidden, 2 * self.latent_dim, dtype=self.dtype, pad_to=self.pad_to, gemm=self.gemm)(c)
         mu, raw = jnp.split(h, 2, axis=-1)
         return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
 
@@ -108,14 +204,16 @@ class GRUEncoder(nn.Module):
     hidden: Sequence[int]
     latent_dim: int
     dtype: Any = jnp.float32
+    gemm: bool = False  # GemmDense for the trunk and head (the cell stays flax's)
 
     def setup(self):
-        def dense(w):
-            return nn.Dense(w, kernel_init=xavier_normal, bias_init=zeros, dtype=self.dtype)
+        def layer(w):  # named by the attribute it is set to (trunk_<i>, out)
+            return (GemmDense if self.gemm else nn.Dense)(w, kernel_init=xavier_normal, bias_init=zeros,
+                                                           dtype=self.dtype)
 
-        self.trunk = [dense(w) for w in self.hidden]
+        self.trunk = [layer(w) for w in self.hidden]
         self.gru = nn.GRUCell(self.hidden[-1], kernel_init=xavier_normal, dtype=self.dtype)
-        self.out = dense(2 * self.latent_dim)
+        self.out = layer(2 * self.latent_dim)
 
     def embed(self, c):
         for layer in self.trunk:
@@ -139,10 +237,17 @@ class ClubNet(nn.Module):
     hidden: int
     latent_dim: int
     dtype: Any = jnp.float32
+    gemm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        dense = lambda w: nn.Dense(w, dtype=self.dtype)  # noqa: E731
+        index = itertools.count()  # Dense_<i> in the order the layers are built, as flax's own naming
+        cls = GemmDense if self.gemm else nn.Dense
+
+        def dense(w):
+            return cls(w, kernel_init=default_kernel_init, bias_init=zeros, dtype=self.dtype,
+                       name=f"Dense_{next(index)}")
+
         mu = dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32)
         logvar = jnp.tanh(dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32))
         return mu, logvar
@@ -155,12 +260,14 @@ class Policy(nn.Module):
     action_size: int
     dtype: Any = jnp.float32
     pad_to: int = 0
+    gemm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        x, fan_in = dense_stack(x, self.hidden, xavier_uniform, self.dtype, self.pad_to)
-        mean = dense_out(x, self.action_size, fan_in, xavier_uniform, self.dtype, self.pad_to)
-        log_std = dense_out(x, self.action_size, fan_in, xavier_uniform, self.dtype, self.pad_to)
+        x, fan_in = dense_stack(x, self.hidden, xavier_uniform, self.dtype, self.pad_to, self.gemm)
+        n = len(self.hidden)
+        out = (x, self.action_size, fan_in, xavier_uniform, self.dtype, self.pad_to, self.gemm)
+        mean, log_std = dense_out(*out, n), dense_out(*out, n + 1)
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
@@ -170,10 +277,11 @@ class Scalar(nn.Module):
     hidden: Sequence[int]
     dtype: Any = jnp.float32
     pad_to: int = 0
+    gemm: bool = False
 
     @nn.compact
     def __call__(self, x):
-        return MLP(self.hidden, 1, dtype=self.dtype, pad_to=self.pad_to)(x)[..., 0]
+        return MLP(self.hidden, 1, dtype=self.dtype, pad_to=self.pad_to, gemm=self.gemm)(x)[..., 0]
 
 
 class Networks:
@@ -182,19 +290,19 @@ class Networks:
     def __init__(self, cfg, obs_size: int, action_size: int, context_size: int):
         L = cfg.latent_dim
         dt = jnp.dtype(cfg.compute_dtype)
-        pad = cfg.pad_hidden_to
+        pad, gemm = cfg.pad_hidden_to, cfg.gemm_reductions
         self.globex = cfg.algo == "globex"
         # The recurrent local encoder, and the width of its state (0: none, the MLP encoder or PEARL).
         self.gru = self.globex and cfg.local_encoder == "gru"
         self.hidden_size = cfg.encoder_hidden[-1] if self.gru else 0
-        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt, pad_to=pad)
-        self.enc_l = GRUEncoder(cfg.encoder_hidden, L, dtype=dt) if self.gru else GaussianEncoder(
-            cfg.encoder_hidden, L, dtype=dt, pad_to=pad)
-        self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt, pad_to=pad)
-        self.club = ClubNet(cfg.club_hidden, L, dtype=dt)
-        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt, pad_to=pad)
-        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad)
-        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad)
+        self.enc_g = GaussianEncoder(cfg.encoder_hidden, L, dtype=dt, pad_to=pad, gemm=gemm)
+        self.enc_l = GRUEncoder(cfg.encoder_hidden, L, dtype=dt, gemm=gemm) if self.gru else GaussianEncoder(
+            cfg.encoder_hidden, L, dtype=dt, pad_to=pad, gemm=gemm)
+        self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt, pad_to=pad, gemm=gemm)
+        self.club = ClubNet(cfg.club_hidden, L, dtype=dt, gemm=gemm)
+        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt, pad_to=pad, gemm=gemm)
+        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm)
+        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm)
         self.obs_size, self.action_size, self.context_size = obs_size, action_size, context_size
         zg = L if cfg.sample_global_embedding else 2 * L
         zl = (L if cfg.sample_local_embedding else 2 * L) if self.globex else 0

@@ -11,6 +11,8 @@
 #   ROWS="bfloat16;|bfloat16;--xla_gpu_triton_gemm_any=true" PHASES=rollout,train SEEDS=5 bash scripts/gpu_levers.sh
 #                                                               # explicit rows (dtype;XLA flags), the rollout too
 #   ROWS="bfloat16;;--set pad_hidden_to=8" ...                  # a row's third field: more trainer flags
+#   ROWS="bfloat16;;--set pad_hidden_to=64|bfloat16;;--set pad_hidden_to=64 --set gemm_reductions=true" SEEDS=5 \
+#     bash scripts/gpu_levers.sh                                # the batch-axis gradient sums as GEMMs (GemmDense)
 # PHASES (train) picks the phases timed; NO_FLOOR=1 skips the rollout's raw mjx.step floor; LIMIT (240) bounds a row.
 set -u
 OUT=${1:-${OUT:-runs/gpu}}; mkdir -p "$OUT"

@@ -442,11 +442,11 @@ def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsy
     assert speed.main(["trainer", "--env", "point-robot", "--preset", "tiny", "--seeds", "1", "--no-fused",
                        "--repeats", "1", "--ceiling-size", "64", "--hbm-gbs", "100",
                        "--set", "grad_steps_per_epoch=4", "--set", "compute_dtype=bfloat16",
-                       "--set", "pad_hidden_to=24"]) == 0
+                       "--set", "pad_hidden_to=24", "--set", "gemm_reductions=true"]) == 0
     out = capsys.readouterr().out
     assert dtypes == ["bfloat16", "bfloat16"]
     # the step-shape ceiling is taken at the matmuls' own (padded) width: tiny's rl_hidden 16 -> 24
-    assert shapes[1] == (1, 16, 24, 24) and "pad_hidden_to 24" in out
+    assert shapes[1] == (1, 16, 24, 24) and "pad_hidden_to 24, gemm_reductions true;" in out
     row = _row(out)
     xla, hlo = (float(x) for x in row["HBM MB/step: XLA / HLO count"].split(" / "))
     assert xla > 0 and hlo > 0
