@@ -395,7 +395,7 @@ def _dot_flops(eqn) -> float:
 def _jaxpr_matmul_flops(jaxpr, while_trips: float | None = None, loops: list | None = None) -> float:
     """Matmul flops of a (closed) jaxpr: every dot_general, 2 x batch x M x K x N, into every
     sub-jaxpr (jit, grad's transposes, custom_jvp/vjp), scan bodies times their length,
-    the largest branch of a cond. A while loop's trip count is not in the jaxpr (a fori_loop of static
+    the largest branch of a cond, a Pallas kernel's body times its grid steps. A while loop's trip count is not in the jaxpr (a fori_loop of static
     bounds is a scan): one with matmuls raises where while_trips is None, else counts its body and condition
     while_trips times, and is appended to `loops`."""
     jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
@@ -418,6 +418,10 @@ def _jaxpr_matmul_flops(jaxpr, while_trips: float | None = None, loops: list | N
             continue
         if name == "cond":
             total += max(count(b) for b in eqn.params["branches"])
+            continue
+        if name == "pallas_call":  # a kernel's body runs once a grid step (fused_critics' kernels)
+            grid = eqn.params["grid_mapping"].grid
+            total += count(eqn.params["jaxpr"]) * float(np.prod(grid))
             continue
         subs = [v for v in eqn.params.values() if hasattr(v, "eqns") or hasattr(getattr(v, "jaxpr", None), "eqns")]
         inner = sum(count(v) for v in subs)
@@ -1193,7 +1197,8 @@ def run_trainer(args) -> int:
         f"- command: `{command}`; git commit: {git_commit()}",
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
-        f"{', gemm_reductions true' if cfg.gemm_reductions else ''}; {cfg.epochs} epochs of "
+        f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
+        f"{', fused_critics true' if cfg.fused_critics else ''}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "

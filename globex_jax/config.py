@@ -146,6 +146,9 @@ class Config:
     # compute the dense layers' gradient sums over the batch (bias and thin-output kernel gradients) as GEMMs
     # (GemmDense, globex_jax/networks.py): the same parameters and function; False = flax's nn.Dense
     gemm_reductions: bool = False
+    # the critics' MLPs (Q1, Q2, V, target V) as fused Pallas kernels (globex_jax/kernels.py): the same
+    # parameters and function; needs compute_dtype bfloat16 and rl_hidden widths, padded, in multiples of 64
+    fused_critics: bool = False
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -497,7 +500,8 @@ def validate(cfg: Config, env: Any) -> None:
         if getattr(cfg, name) not in allowed:
             bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
     for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding",
-                 "consider_dynamics", "pair_rl_with_context_rows", "gemm_reductions"):
+                 "consider_dynamics", "pair_rl_with_context_rows", "gemm_reductions",
+                 "fused_critics"):
         if not isinstance(getattr(cfg, name), bool):
             bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
     if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
@@ -522,8 +526,12 @@ def validate(cfg: Config, env: Any) -> None:
             bad("pad_hidden_to", f"{cfg.algo}'s networks are not padded; leave it 0")
         if cfg.gemm_reductions:
             bad("gemm_reductions", f"{cfg.algo}'s networks do not use GemmDense; leave it false")
+        if cfg.fused_critics:
+            bad("fused_critics", f"{cfg.algo}'s critics are not fused; leave it false")
         _validate_metacure(cfg, env, bad)
         return
+    if cfg.fused_critics is True:
+        _validate_fused_critics(cfg, bad)
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
     ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
@@ -596,6 +604,21 @@ def use_next_obs(cfg: Config, env: Any) -> bool:
 # Field documentation: `python -m experiments.train --list-fields` prints it with each preset's default.
 # ---------------------------------------------------------------------------
 
+def _validate_fused_critics(cfg: Config, bad) -> None:
+    """fused_critics: the kernels take bfloat16 inputs, and hidden widths in whole [rows, 64] tiles."""
+    from globex_jax.kernels import TILE
+    from globex_jax.networks import padded
+
+    if cfg.compute_dtype != "bfloat16":
+        bad("fused_critics", f"the fused kernels compute in bfloat16; set compute_dtype=bfloat16 (got "
+            f"{cfg.compute_dtype})")
+    widths = [padded(w, cfg.pad_hidden_to) for w in cfg.rl_hidden]
+    if any(w % TILE for w in widths):
+        bad("fused_critics", f"needs every rl_hidden width, padded, a multiple of {TILE}; got "
+            f"{'-'.join(map(str, widths))} (rl_hidden {'-'.join(map(str, cfg.rl_hidden))}, pad_hidden_to "
+            f"{cfg.pad_hidden_to}): set pad_hidden_to={TILE}")
+
+
 FIELD_DOCS: dict[str, str] = {
     "env": "the meta-task environment (--env)",
     "algo": "the algorithm (--algo): globex, pearl, metacure or globex-metacure",
@@ -658,6 +681,10 @@ FIELD_DOCS: dict[str, str] = {
                        "gradients, 1-wide outputs' kernel gradients) as GEMMs, which XLA's GPU reductions are "
                        "slow at; the same parameters and sums, in another order; false (the default) = flax's "
                        "nn.Dense; GLOBEX and PEARL (the GRU encoder's cell stays flax's)",
+    "fused_critics": "speed only: the critics' MLPs (Q1, Q2, V and the target V) run as fused Pallas kernels "
+                     "(Triton on a GPU; an interpreter elsewhere, slow), one block of rows through every layer on "
+                     "chip; the same parameters and function; needs compute_dtype=bfloat16 and rl_hidden widths, "
+                     "padded, in multiples of 64 (pad_hidden_to=64); false (the default) = off; GLOBEX and PEARL",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

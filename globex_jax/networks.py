@@ -36,6 +36,9 @@ import jax.numpy as jnp
 from flax.linen.dtypes import promote_dtype
 from flax.linen.linear import default_kernel_init
 
+from globex_jax import kernels
+from globex_jax.kernels import column_sums
+
 xavier_normal = nn.initializers.xavier_normal()
 xavier_uniform = nn.initializers.xavier_uniform()
 zeros = nn.initializers.zeros
@@ -60,9 +63,7 @@ def _thin(a):
     return _pad_cols(a, GEMM_MIN_WIDTH) if a.shape[-1] < GEMM_MIN_WIDTH else a
 
 
-def _dot(a, b, contract):
-    """lax.dot_general contracting a's axis contract[0] with b's contract[1], at the default precision."""
-    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=None)
+_dot = kernels.dot
 
 
 def _gemm_dense_fwd(x, kernel, bias):
@@ -77,9 +78,7 @@ def _gemm_dense_bwd(res, dy):
     x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K], [R, max(N, 8)]
     dx = _dot(dy, kernel, (dy.ndim - 1, 1))  # [..., K]
     dkernel = _dot(x2, dy2, (0, 0))[:, :n]  # x2.T @ dy2: [K, N]
-    # The barrier hides that the operand is a constant, so XLA cannot simplify the dot back into a reduce.
-    ones = jax.lax.optimization_barrier(jnp.ones((GEMM_MIN_WIDTH, x2.shape[0]), dy.dtype))
-    dbias = _dot(ones, dy2, (1, 0))[0, :n]  # the column sums of dy2 [N]
+    dbias = column_sums(dy2)[:n]  # ones [8, R] @ dy2, the ones behind a barrier so XLA keeps it a GEMM
     return dx, dkernel, dbias
 
 
@@ -271,16 +270,56 @@ class Policy(nn.Module):
         return mean, jnp.clip(log_std, LOG_STD_MIN, LOG_STD_MAX)
 
 
+class DenseParams(nn.Module):
+    """A dense layer's parameters alone, as nn.Dense declares them ("kernel" [in, out], then "bias" [out],
+    float32, the same initialiser calls in the same order), for a module that computes with them itself."""
+
+    features: int
+    kernel_init: nn.initializers.Initializer = default_kernel_init
+
+    @nn.compact
+    def __call__(self, fan_in: int):
+        kernel = self.param("kernel", self.kernel_init, (fan_in, self.features), jnp.float32)
+        bias = self.param("bias", zeros, (self.features,), jnp.float32)
+        return kernel, bias
+
+
+class FusedMLP(nn.Module):
+    """MLP(hidden, 1)'s parameters (Dense_0 ... Dense_<n>, padded as MLP pads them) and function, computed by
+    `kernels.fused_mlp` (config field `fused_critics`): [..., D] -> [..., 1] float32."""
+
+    hidden: Sequence[int]
+    dtype: Any = jnp.float32
+    pad_to: int = 0
+
+    @nn.compact
+    def __call__(self, x):
+        fan_in, width_in = x.shape[-1], x.shape[-1]
+        params = []
+        for i, width in enumerate(list(self.hidden) + [1]):
+            out = padded(width, self.pad_to) if i < len(self.hidden) else 1
+            init = padded_init(xavier_normal, fan_in, width) if self.pad_to else xavier_normal
+            params.append(DenseParams(out, kernel_init=init, name=f"Dense_{i}")(width_in))
+            fan_in, width_in = width, out
+        ks, bs = zip(*params)
+        return kernels.fused_mlp(x.astype(self.dtype), ks, bs)[..., None]
+
+
 class Scalar(nn.Module):
-    """Q(s, a, z) or V(s, z): inputs concatenated upstream, [..., D] -> [...]."""
+    """Q(s, a, z) or V(s, z): inputs concatenated upstream, [..., D] -> [...].
+
+    fused (config field `fused_critics`): the same parameters and function through FusedMLP's Pallas kernels."""
 
     hidden: Sequence[int]
     dtype: Any = jnp.float32
     pad_to: int = 0
     gemm: bool = False
+    fused: bool = False
 
     @nn.compact
     def __call__(self, x):
+        if self.fused:
+            return FusedMLP(self.hidden, dtype=self.dtype, pad_to=self.pad_to, name="MLP_0")(x)[..., 0]
         return MLP(self.hidden, 1, dtype=self.dtype, pad_to=self.pad_to, gemm=self.gemm)(x)[..., 0]
 
 
@@ -301,8 +340,9 @@ class Networks:
         self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt, pad_to=pad, gemm=gemm)
         self.club = ClubNet(cfg.club_hidden, L, dtype=dt, gemm=gemm)
         self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt, pad_to=pad, gemm=gemm)
-        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm)
-        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm)
+        fused = cfg.fused_critics
+        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm, fused=fused)
+        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm, fused=fused)
         self.obs_size, self.action_size, self.context_size = obs_size, action_size, context_size
         zg = L if cfg.sample_global_embedding else 2 * L
         zl = (L if cfg.sample_local_embedding else 2 * L) if self.globex else 0
