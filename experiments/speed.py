@@ -1104,6 +1104,15 @@ def _num(x: float, spec: str, none: str = "n/a") -> str:
     return format(x, spec) if x is not None and np.isfinite(x) else none
 
 
+def fused_words(cfg) -> str:
+    """The config line's words for fused_critics: its kernels' launch (GLOBEX_FUSED_* may change it)."""
+    if not cfg.fused_critics:
+        return ""
+    from globex_jax import kernels
+
+    return f", fused_critics true (block rows {kernels.BLOCK_ROWS}, warps {kernels.NUM_WARPS})"
+
+
 def run_trainer(args) -> int:
     from globex_jax.algos import make_trainer
     from globex_jax.networks import padded
@@ -1198,7 +1207,7 @@ def run_trainer(args) -> int:
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
         f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
-        f"{', fused_critics true' if cfg.fused_critics else ''}; {cfg.epochs} epochs of "
+        f"{fused_words(cfg)}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "

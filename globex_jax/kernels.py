@@ -24,18 +24,36 @@ Off a GPU the kernels run in Pallas's interpreter (`interpret=True`): the same a
 
 from __future__ import annotations
 
-from functools import partial
+import os
 
 import jax
 import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
+def _env_power_of_two(name: str, default: int, low: int, high: int) -> int:
+    """An integer from the environment variable `name` (default when unset): a power of two in [low, high]."""
+    raw = os.environ.get(name, "")
+    if not raw:
+        return default
+    try:
+        value = int(raw)
+    except ValueError:
+        value = 0
+    if value < low or value > high or value & (value - 1):
+        raise ValueError(f"{name}={raw!r}: expected a power of two in [{low}, {high}]")
+    return value
+
+
 TILE = 64
-BLOCK_ROWS = 64
-# Triton's launch: 8 warps share a block's tiles (the forward pass holds two layers' [64, 320] activations at
-# once); no software pipelining (the kernels have no loops: every tile product is unrolled).
-NUM_WARPS = 8
+# A program's rows. Every program reads all of the weights (from L2 at these sizes: a 320-wide layer's bfloat16
+# kernel is 200 KB, more than an SM's shared memory), so more rows a program means fewer weight reads and more
+# registers. GLOBEX_FUSED_BLOCK_ROWS and GLOBEX_FUSED_WARPS (Triton's warps a program) override the defaults, for
+# tuning on a GPU with experiments.speed; neither changes a row's arithmetic.
+BLOCK_ROWS = _env_power_of_two("GLOBEX_FUSED_BLOCK_ROWS", 64, 16, 256)
+# 8 warps share a block's tiles (the forward pass holds two layers' [64, 320] activations at once); no software
+# pipelining (the kernels have no loops: every tile product is unrolled).
+NUM_WARPS = _env_power_of_two("GLOBEX_FUSED_WARPS", 8, 1, 32)
 _SUM_ROWS = 8  # the ones operand's rows in column_sums (a GEMM's smallest useful M)
 
 
@@ -43,6 +61,14 @@ def dot(a, b, contract, out_dtype=None):
     """lax.dot_general contracting a's axis contract[0] with b's contract[1], at the default precision."""
     return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=None,
                                preferred_element_type=out_dtype)
+
+
+def _tile_dot(a, b, contract):
+    """A tile product inside a kernel, float32 accumulation. Float32 tiles are multiplied in full precision
+    (Triton's default for them is TF32); bfloat16 tiles as they are."""
+    precision = jax.lax.Precision.HIGHEST if a.dtype == jnp.float32 else None
+    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=precision,
+                               preferred_element_type=jnp.float32)
 
 
 def column_sums(a, out_dtype=None):
@@ -110,7 +136,7 @@ def _forward_kernel(n: int, widths, dp: int, save: bool):
                 acc = jnp.zeros((BLOCK_ROWS, TILE), jnp.float32)
                 start = 0
                 for t, w in zip(tiles, tile_widths):
-                    acc += jnp.dot(t, w_refs[k][pl.ds(start, w), cols], preferred_element_type=jnp.float32)
+                    acc += _tile_dot(t, w_refs[k][pl.ds(start, w), cols], (1, 0))
                     start += w
                 acc += b_refs[k][cols].astype(jnp.float32)[None, :]
                 h = jnp.maximum(acc, 0.0).astype(dtype)
@@ -152,14 +178,14 @@ def _backward_kernel(n: int, widths, dp: int):
                 rows = pl.ds(i * TILE, TILE)
                 acc = jnp.zeros((BLOCK_ROWS, TILE), jnp.float32)
                 for j, gj in enumerate(g):
-                    acc += dot(gj, w_refs[k][rows, pl.ds(j * TILE, TILE)], (1, 1), jnp.float32)
+                    acc += _tile_dot(gj, w_refs[k][rows, pl.ds(j * TILE, TILE)], (1, 1))
                 gi = jnp.where(h_refs[k - 1][:, rows] > 0, acc, 0.0).astype(dtype)
                 g_refs[k - 1][:, rows] = gi
                 prev.append(gi)
             g = prev
         acc = jnp.zeros((BLOCK_ROWS, dp), jnp.float32)
         for j, gj in enumerate(g):
-            acc += dot(gj, w_refs[0][:, pl.ds(j * TILE, TILE)], (1, 1), jnp.float32)
+            acc += _tile_dot(gj, w_refs[0][:, pl.ds(j * TILE, TILE)], (1, 1))
         dx_ref[...] = acc.astype(dx_ref.dtype)
 
     return kernel

@@ -13,6 +13,10 @@
 #   ROWS="bfloat16;;--set pad_hidden_to=8" ...                  # a row's third field: more trainer flags
 #   ROWS="bfloat16;;--set pad_hidden_to=64|bfloat16;;--set pad_hidden_to=64 --set gemm_reductions=true" SEEDS=5 \
 #     bash scripts/gpu_levers.sh                                # the batch-axis gradient sums as GEMMs (GemmDense)
+#   ROWS="bfloat16;;--set pad_hidden_to=64|bfloat16;;--set pad_hidden_to=64 --set fused_critics=true|bfloat16;;--set \
+#     pad_hidden_to=64 --set fused_critics=true;GLOBEX_FUSED_BLOCK_ROWS=128 GLOBEX_FUSED_WARPS=16" SEEDS=5 \
+#     bash scripts/gpu_levers.sh                                # the critics as fused Pallas kernels; a row's
+#                                                               # fourth field: environment settings for its process
 # PHASES (train) picks the phases timed; NO_FLOOR=1 skips the rollout's raw mjx.step floor; LIMIT (240) bounds a row.
 set -u
 OUT=${1:-${OUT:-runs/gpu}}; mkdir -p "$OUT"
@@ -27,10 +31,10 @@ else
   for dt in ${DTYPES:-float32 bfloat16}; do for f in "${sets[@]}"; do rows+=("$dt;$f"); done; done
 fi
 for i in "${!rows[@]}"; do
-  IFS=';' read -r dt flags more <<< "${rows[$i]}"
-  echo "== row $i: compute_dtype=$dt, XLA_FLAGS='$flags', more: '$more'"
+  IFS=';' read -r dt flags more envs <<< "${rows[$i]}"
+  echo "== row $i: compute_dtype=$dt, XLA_FLAGS='$flags', more: '$more', environment: '$envs'"
   s=$(date +%s)
-  XLA_FLAGS="$flags" timeout "${LIMIT:-240}" python3 -m experiments.speed trainer --env cheetah-vel --seeds "$SEEDS" \
+  env $envs XLA_FLAGS="$flags" timeout "${LIMIT:-240}" python3 -m experiments.speed trainer --env cheetah-vel --seeds "$SEEDS" \
     --phases "${PHASES:-train}" --no-fused --repeats 2 --set matmul_precision=high --set compute_dtype="$dt" \
     $more "${floor[@]}" --out "$OUT/levers-row$i.md" 2>&1 | grep -v -i warn | tail -14
   echo "row $i: wall $(( $(date +%s) - s )) s"
