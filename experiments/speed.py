@@ -54,6 +54,12 @@ seeds x B episodes side by side in a pass (`passes.layout`), and their ratio
 per second of rollout (its evaluation steps are not counted); peak device
 memory; and the projected full run (init + compile + epochs x epoch time).
 
+`python -m experiments.speed kernels`: the critic's MLP alone (`--seeds` vmapped, `--rows` a seed, 320-wide layers
+by default), flax's layers (with and without `gemm_reductions`) against the fused Pallas kernels of
+`fused_critics` at each `--launch` (rows a program x warps): each program's compile, forward and forward +
+backward wall time (a loop of dependent calls compiled as one program), counted matmul TFLOP/s, HBM bytes by
+the HLO count and GB/s, and the error of its output and gradients against float32 layers at highest.
+
 Every subcommand only prints unless `--out FILE` names a markdown file to append its table to.
 """
 
@@ -1447,6 +1453,136 @@ def run_profile(args) -> int:
     return 0
 
 
+def parse_launches(text: str) -> list[tuple[int, int]]:
+    """'64x8,128x16' -> [(64, 8), (128, 16)]: the fused kernels' block rows x warps."""
+    out = []
+    for item in text.split(","):
+        try:
+            rows, warps = (int(v) for v in item.strip().lower().split("x"))
+        except ValueError:
+            raise ValueError(f"--launch: ROWSxWARPS items, e.g. 64x8,128x16; got {item!r}") from None
+        out.append((rows, warps))
+    return out
+
+
+def _kernel_rows(args, hidden, dtype, launches) -> list[str]:
+    """`speed kernels`' table rows: each program's compile, timings, counts and errors."""
+    from globex_jax import kernels
+    from globex_jax.networks import Scalar
+
+    keys = jax.random.split(jax.random.PRNGKey(0), args.seeds + 1)
+    x = jax.random.normal(keys[0], (args.seeds, args.rows, args.input), jnp.float32)
+    flax_mlp = {g: Scalar(hidden, dtype=dtype, gemm=g) for g in (False, True)}
+    params = jax.vmap(lambda k: flax_mlp[False].init(k, x[0, :1]))(keys[1:])
+
+    def with_flax(gemm):
+        return lambda p, x: flax_mlp[gemm].apply(p, x)
+
+    def with_kernels(rows, warps):
+        def f(p, x):
+            ls = [p["params"]["MLP_0"][f"Dense_{i}"] for i in range(len(hidden) + 1)]
+            return kernels.fused_mlp(x.astype(dtype), [d["kernel"] for d in ls], [d["bias"] for d in ls],
+                                     block_rows=rows, num_warps=warps)
+        return f
+
+    def reference(p, x):  # float32 at highest, layer by layer
+        y = x
+        for i in range(len(hidden)):
+            d = p["params"]["MLP_0"][f"Dense_{i}"]
+            y = jnp.maximum(jnp.matmul(y, d["kernel"], precision="highest") + d["bias"], 0.0)
+        d = p["params"]["MLP_0"][f"Dense_{len(hidden)}"]
+        return (jnp.matmul(y, d["kernel"], precision="highest") + d["bias"])[..., 0]
+
+    def loss(f):
+        return lambda p, x: jnp.sum(jnp.sin(f(p, x)))
+
+    def programs(f):
+        """(forward, forward + backward) over the seeds, and a loop of `calls` dependent calls of each."""
+        fwd = jax.vmap(f)
+        both = jax.vmap(jax.value_and_grad(loss(f), argnums=(0, 1)))
+
+        def fwd_loop(p, x):
+            def body(_, x):
+                return x + 1e-30 * jnp.mean(fwd(p, x))
+            return jax.lax.fori_loop(0, args.calls, body, x)
+
+        def both_loop(p, x):
+            def body(_, c):
+                x, acc = c
+                v, (g, dx) = both(p, x)
+                return x + 1e-30 * dx, acc + jnp.sum(v) + sum(jnp.sum(leaf) for leaf in jax.tree.leaves(g))
+            return jax.lax.fori_loop(0, args.calls, body, (x, jnp.float32(0)))
+
+        return fwd, both, fwd_loop, both_loop
+
+    ref_y = jax.jit(jax.vmap(reference))(params, x)
+    ref_g = jax.jit(jax.vmap(jax.grad(loss(reference), argnums=(0, 1))))(params, x)
+    variants = [("flax layers", "-", with_flax(False)), ("flax layers, gemm_reductions", "-", with_flax(True))]
+    variants += [("fused kernels", f"{r} x {w}", with_kernels(r, w)) for r, w in launches]
+    rows = []
+    for name, launch, f in variants:
+        _progress(f"kernels: {name} {launch}")
+        fwd, both, fwd_loop, both_loop = programs(f)
+        try:
+            t0 = time.perf_counter()
+            both_c = jax.jit(both).lower(params, x).compile()
+            compile_s = time.perf_counter() - t0
+            y = jax.jit(fwd)(params, x)
+            _, g = both_c(params, x)
+            loops = [jax.jit(fn).lower(params, x).compile() for fn in (fwd_loop, both_loop)]
+            fwd_s, both_s = (_best_s(c, params, x, repeats=args.repeats) / args.calls for c in loops)
+        except Exception as e:  # a launch the GPU cannot compile or run: say so, and go on
+            rows.append(f"| {name} | {launch} | failed: {type(e).__name__}: {str(e).splitlines()[0][:120]} "
+                        "| | | | | | | |")
+            continue
+        err_y = float(jnp.max(jnp.abs(y - ref_y)) / jnp.max(jnp.abs(ref_y)))
+        err_g = max(float(jnp.max(jnp.abs(a - b)) / (jnp.max(jnp.abs(b)) + 1e-30))
+                    for a, b in zip(jax.tree.leaves(g), jax.tree.leaves(ref_g)))
+        flop = matmul_flops(both, params, x)
+        hbm = HloBytes(both_c.as_text())
+        moved = hbm.computation_bytes(hbm.entry)
+        rows.append(f"| {name} | {launch} | {compile_s:.1f} | {1e6 * fwd_s:.1f} | {1e6 * both_s:.1f} "
+                    f"| {flop / both_s / 1e12:.1f} | {moved / 1e6:.1f} | {moved / both_s / 1e9:.0f} "
+                    f"| {err_y:.1e} | {err_g:.1e} |")
+    return rows
+
+
+def run_kernels(args) -> int:
+    """The critic's MLP alone, vmapped over seeds as the train step runs it: flax's layers (as with
+    fused_critics off, with and without gemm_reductions) against the fused kernels at each launch."""
+    from globex_jax import kernels
+
+    hidden = tuple(int(w) for w in args.hidden.split(","))
+    kernels.check_widths(hidden)
+    dtype = jnp.dtype(args.dtype)
+    if args.seeds < 1 or args.rows < 1 or args.input < 1 or args.calls < 1 or args.repeats < 1:
+        raise ValueError("--seeds, --rows, --input, --calls and --repeats: positive integers")
+    launches = parse_launches(args.launch)
+    with jax.default_matmul_precision(args.matmul_precision):
+        rows = _kernel_rows(args, hidden, dtype, launches)
+    header = ["| program | launch (rows x warps) | compile s (fwd + bwd) | forward us | forward + backward us "
+              "| TFLOP/s (fwd + bwd, counted) | HBM MB (fwd + bwd, HLO count) | GB/s | max rel err y | "
+              "max rel err grads |", "|---|---|---|---|---|---|---|---|---|---|"]
+    command = "python -m experiments.speed " + " ".join(args.argv)
+    lines = [
+        f"- versions: {versions()}",
+        f"- command: `{command}`; git commit: {git_commit()}",
+        f"- the critic's MLP: {args.seeds} seed(s) vmapped, {args.rows} rows, input {args.input}, hidden "
+        f"{'-'.join(map(str, hidden))}, 1-wide output; compute_dtype {args.dtype}, matmul_precision "
+        f"{args.matmul_precision}; forward + backward: the value and the gradients of sum(sin(y)) with respect to "
+        "the parameters and the input",
+        f"- us: a call's wall time, best of {args.repeats} loops of {args.calls} dependent calls compiled as one "
+        "program; TFLOP/s: matmul_flops of one call (a kernel's tile products times its grid; the kernels "
+        "multiply the input padded to a power of two) over that time; HBM MB: HloBytes over one compiled call "
+        "(a kernel counts its operands and results); errors: the largest absolute difference from the float32 "
+        "layers at highest over the largest absolute reference value, for y and for each gradient (the worst)",
+    ]
+    title = f"kernels: {datetime.date.today().isoformat()}, {machine()}"
+    print("\n".join(["", f"## {title}", "", *lines, "", *header, *rows]), flush=True)
+    _report(title, lines, header + rows, args.out, echo=False)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.speed", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -1508,6 +1644,21 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", metavar="FILE",
                    help="markdown file to append the tables to (default: print only)")
     p.set_defaults(func=run_profile)
+
+    p = sub.add_parser("kernels", help="the critic's MLP alone: flax's layers against the fused kernels")
+    p.add_argument("--seeds", type=int, default=5, help="seeds vmapped (default 5)")
+    p.add_argument("--rows", type=int, default=4096, help="rows a seed (default 4096: meta_batch 16 x batch 256)")
+    p.add_argument("--input", type=int, default=37, help="input width (default 37, cheetah-vel's Q input)")
+    p.add_argument("--hidden", default="320,320,320", help="hidden widths, multiples of 64 (default 320,320,320)")
+    p.add_argument("--dtype", default="bfloat16", help="compute dtype (default bfloat16)")
+    p.add_argument("--matmul-precision", default="high", help="jax_default_matmul_precision (default high)")
+    p.add_argument("--launch", default="64x8", metavar="ROWSxWARPS,...",
+                   help="the fused kernels' launches to time, e.g. 64x8,128x8,128x16 (default 64x8)")
+    p.add_argument("--calls", type=int, default=50, help="dependent calls a timed loop (default 50)")
+    p.add_argument("--repeats", type=int, default=5, help="timed loops, best kept (default 5)")
+    p.add_argument("--out", default="", metavar="FILE",
+                   help="markdown file to append the table to (default: print only)")
+    p.set_defaults(func=run_kernels)
     return parser
 
 

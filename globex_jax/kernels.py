@@ -25,6 +25,7 @@ Off a GPU the kernels run in Pallas's interpreter (`interpret=True`): the same a
 from __future__ import annotations
 
 import os
+from functools import partial
 
 import jax
 import jax.numpy as jnp
@@ -100,9 +101,9 @@ def _interpret() -> bool:
     return jax.default_backend() != "gpu" if INTERPRET is None else INTERPRET
 
 
-def _triton():
+def _triton(num_warps: int):
     """The Triton backend's launch parameters (naming them picks Pallas's Triton backend on a GPU)."""
-    return pltriton.CompilerParams(num_warps=NUM_WARPS, num_stages=1)
+    return pltriton.CompilerParams(num_warps=num_warps, num_stages=1)
 
 
 def _full(shape):
@@ -110,14 +111,14 @@ def _full(shape):
     return pl.BlockSpec(shape, lambda i: (0,) * len(shape))
 
 
-def _rows(width):
-    """A BlockSpec of BLOCK_ROWS rows (and every column, if 2-D) at grid step i."""
+def _rows(br: int, width):
+    """A BlockSpec of br rows (and every column, if 2-D) at grid step i."""
     if width is None:
-        return pl.BlockSpec((BLOCK_ROWS,), lambda i: (i,))
-    return pl.BlockSpec((BLOCK_ROWS, width), lambda i: (i, 0))
+        return pl.BlockSpec((br,), lambda i: (i,))
+    return pl.BlockSpec((br, width), lambda i: (i, 0))
 
 
-def _forward_kernel(n: int, widths, dp: int, save: bool):
+def _forward_kernel(n: int, widths, dp: int, save: bool, br: int):
     """The forward kernel of an MLP with n hidden layers of `widths` on dp-wide inputs.
 
     Refs: x [BR, dp], W_0 .. W_{n-1}, w_out [H_{n-1}], b_0 .. b_{n-1}; outputs y [BR] (float32, without the
@@ -133,7 +134,7 @@ def _forward_kernel(n: int, widths, dp: int, save: bool):
             out = []
             for j in range(widths[k] // TILE):
                 cols = pl.ds(j * TILE, TILE)
-                acc = jnp.zeros((BLOCK_ROWS, TILE), jnp.float32)
+                acc = jnp.zeros((br, TILE), jnp.float32)
                 start = 0
                 for t, w in zip(tiles, tile_widths):
                     acc += _tile_dot(t, w_refs[k][pl.ds(start, w), cols], (1, 0))
@@ -144,7 +145,7 @@ def _forward_kernel(n: int, widths, dp: int, save: bool):
                     h_refs[k][:, cols] = h
                 out.append(h)
             tiles, tile_widths = out, [TILE] * len(out)
-        y = jnp.zeros((BLOCK_ROWS,), jnp.float32)
+        y = jnp.zeros((br,), jnp.float32)
         for j, t in enumerate(tiles):
             w = w_out_ref[pl.ds(j * TILE, TILE)].astype(jnp.float32)
             y += jnp.sum(t.astype(jnp.float32) * w[None, :], axis=1)
@@ -153,7 +154,7 @@ def _forward_kernel(n: int, widths, dp: int, save: bool):
     return kernel
 
 
-def _backward_kernel(n: int, widths, dp: int):
+def _backward_kernel(n: int, widths, dp: int, br: int):
     """The backward data pass of the same MLP for one block of rows.
 
     Refs: dy [BR] float32, h_0 .. h_{n-1}, W_0 .. W_{n-1}, w_out; outputs dx [BR, dp], then g_0 .. g_{n-1}
@@ -176,14 +177,14 @@ def _backward_kernel(n: int, widths, dp: int):
             prev = []
             for i in range(widths[k - 1] // TILE):
                 rows = pl.ds(i * TILE, TILE)
-                acc = jnp.zeros((BLOCK_ROWS, TILE), jnp.float32)
+                acc = jnp.zeros((br, TILE), jnp.float32)
                 for j, gj in enumerate(g):
                     acc += _tile_dot(gj, w_refs[k][rows, pl.ds(j * TILE, TILE)], (1, 1))
                 gi = jnp.where(h_refs[k - 1][:, rows] > 0, acc, 0.0).astype(dtype)
                 g_refs[k - 1][:, rows] = gi
                 prev.append(gi)
             g = prev
-        acc = jnp.zeros((BLOCK_ROWS, dp), jnp.float32)
+        acc = jnp.zeros((br, dp), jnp.float32)
         for j, gj in enumerate(g):
             acc += _tile_dot(gj, w_refs[0][:, pl.ds(j * TILE, TILE)], (1, 1))
         dx_ref[...] = acc.astype(dx_ref.dtype)
@@ -191,13 +192,13 @@ def _backward_kernel(n: int, widths, dp: int):
     return kernel
 
 
-def _prepare(x, kernels, biases):
+def _prepare(x, kernels, biases, br: int):
     """x [R, D] and the float32 parameters -> (x padded [Rp, dp], hidden kernels (W_0 padded to dp rows), w_out
     [H], hidden biases), all in x's dtype."""
     dtype = x.dtype
     r, d = x.shape
     dp = _input_width(d)
-    rp = -(-r // BLOCK_ROWS) * BLOCK_ROWS
+    rp = -(-r // br) * br
     xp = jnp.pad(x, ((0, rp - r), (0, dp - d)))
     ws = [k.astype(dtype) for k in kernels[:-1]]
     ws[0] = jnp.pad(ws[0], ((0, dp - d), (0, 0)))
@@ -206,32 +207,32 @@ def _prepare(x, kernels, biases):
     return xp, ws, w_out, bs
 
 
-def _forward(x, kernels, biases, save: bool):
+def _forward(x, kernels, biases, save: bool, br: int, warps: int):
     """(y [R] float32, the padded operands and saved activations for the backward pass)."""
-    xp, ws, w_out, bs = _prepare(x, kernels, biases)
+    xp, ws, w_out, bs = _prepare(x, kernels, biases, br)
     rp, dp = xp.shape
     n = len(ws)
     widths = tuple(w.shape[1] for w in ws)
     out_shape = [jax.ShapeDtypeStruct((rp,), jnp.float32)]
-    out_specs = [_rows(None)]
+    out_specs = [_rows(br, None)]
     if save:
         out_shape += [jax.ShapeDtypeStruct((rp, w), x.dtype) for w in widths]
-        out_specs += [_rows(w) for w in widths]
+        out_specs += [_rows(br, w) for w in widths]
     outs = pl.pallas_call(
-        _forward_kernel(n, widths, dp, save),
+        _forward_kernel(n, widths, dp, save, br),
         out_shape=out_shape,
-        grid=(rp // BLOCK_ROWS,),
-        in_specs=[_rows(dp)] + [_full(w.shape) for w in ws] + [_full(w_out.shape)] + [_full(b.shape) for b in bs],
+        grid=(rp // br,),
+        in_specs=[_rows(br, dp)] + [_full(w.shape) for w in ws] + [_full(w_out.shape)] + [_full(b.shape) for b in bs],
         out_specs=out_specs,
         interpret=_interpret(),
-        compiler_params=_triton(),
+        compiler_params=_triton(warps),
         name="fused_mlp_forward",
     )(xp, *ws, w_out, *bs)
     y = outs[0][:x.shape[0]] + biases[-1][0].astype(jnp.float32)
     return y, (xp, ws, w_out, outs[1:])
 
 
-def _backward(x_shape, xp, ws, w_out, hs, dy):
+def _backward(x_shape, xp, ws, w_out, hs, dy, br: int, warps: int):
     """The gradients (dx [R, D], kernels, biases) from the forward pass's operands and dy [R] float32."""
     rp, dp = xp.shape
     r, d = x_shape
@@ -240,13 +241,14 @@ def _backward(x_shape, xp, ws, w_out, hs, dy):
     dtype = xp.dtype
     dyp = jnp.pad(dy.astype(jnp.float32), (0, rp - r))  # padded rows: dy = 0, so every gradient there is 0
     outs = pl.pallas_call(
-        _backward_kernel(n, widths, dp),
+        _backward_kernel(n, widths, dp, br),
         out_shape=[jax.ShapeDtypeStruct((rp, dp), dtype)] + [jax.ShapeDtypeStruct((rp, w), dtype) for w in widths],
-        grid=(rp // BLOCK_ROWS,),
-        in_specs=[_rows(None)] + [_rows(w) for w in widths] + [_full(w.shape) for w in ws] + [_full(w_out.shape)],
-        out_specs=[_rows(dp)] + [_rows(w) for w in widths],
+        grid=(rp // br,),
+        in_specs=[_rows(br, None)] + [_rows(br, w) for w in widths] + [_full(w.shape) for w in ws]
+        + [_full(w_out.shape)],
+        out_specs=[_rows(br, dp)] + [_rows(br, w) for w in widths],
         interpret=_interpret(),
-        compiler_params=_triton(),
+        compiler_params=_triton(warps),
         name="fused_mlp_backward",
     )(dyp, *hs, *ws, w_out)
     dx, gs = outs[0][:r, :d], outs[1:]
@@ -260,32 +262,40 @@ def _backward(x_shape, xp, ws, w_out, hs, dy):
     return dx, tuple(dkernels), tuple(dbiases)
 
 
-@jax.custom_vjp
-def _fused_mlp_2d(x, kernels, biases):
-    return _forward(x, kernels, biases, save=False)[0]
+@partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _fused_mlp_2d(x, kernels, biases, br, warps):
+    return _forward(x, kernels, biases, False, br, warps)[0]
 
 
-def _fused_fwd(x, kernels, biases):
-    y, (xp, ws, w_out, hs) = _forward(x, kernels, biases, save=True)
+def _fused_fwd(x, kernels, biases, br, warps):
+    y, (xp, ws, w_out, hs) = _forward(x, kernels, biases, True, br, warps)
     return y, (x, xp, ws, w_out, tuple(hs))
 
 
-def _fused_bwd(res, dy):
+def _fused_bwd(br, warps, res, dy):
     x, xp, ws, w_out, hs = res
-    return _backward(x.shape, xp, ws, w_out, hs, dy)
+    return _backward(x.shape, xp, ws, w_out, hs, dy, br, warps)
 
 
 _fused_mlp_2d.defvjp(_fused_fwd, _fused_bwd)
 
 
-def fused_mlp(x, kernels, biases):
+def fused_mlp(x, kernels, biases, block_rows: int | None = None, num_warps: int | None = None):
     """relu MLP with a 1-wide linear output: x [..., D] (the compute dtype) -> [...] float32.
 
     kernels: W_0 [D, H_0], ..., W_{n-1} [H_{n-2}, H_{n-1}], W_out [H_{n-1}, 1]; biases: b_0 [H_0], ...,
-    b_out [1]; float32 (flax's nn.Dense layout). Every H_k a multiple of TILE."""
+    b_out [1]; float32 (flax's nn.Dense layout). Every H_k a multiple of TILE. block_rows and num_warps (powers
+    of two; default BLOCK_ROWS and NUM_WARPS) set the kernels' launch, not their arithmetic."""
     check_widths([k.shape[1] for k in kernels[:-1]])
     if kernels[-1].shape[1] != 1:
         raise ValueError(f"fused_mlp: the output layer must be 1 wide, got {kernels[-1].shape}")
+    br = BLOCK_ROWS if block_rows is None else block_rows
+    warps = NUM_WARPS if num_warps is None else num_warps
+    for name, v in (("block_rows", br), ("num_warps", warps)):
+        if v < 1 or v & (v - 1):
+            raise ValueError(f"fused_mlp: {name} must be a power of two, got {v}")
+    if br < 16:
+        raise ValueError(f"fused_mlp: block_rows must be at least 16 (a Triton dot's smallest M), got {br}")
     lead = x.shape[:-1]
-    y = _fused_mlp_2d(x.reshape(-1, x.shape[-1]), tuple(kernels), tuple(biases))
+    y = _fused_mlp_2d(x.reshape(-1, x.shape[-1]), tuple(kernels), tuple(biases), br, warps)
     return y.reshape(lead)

@@ -502,3 +502,22 @@ def test_rollout_figures_count_each_familys_collection_by_hand():
     # 2 draws x (1 prior + 1 posterior slot) x 20 = 80; two passes of 20; pass 1: 2 slots + 2 test tasks x 2 episodes
     steps, sequential, B, _ = speed.rollout_figures(cfg, make_trainer(cfg, env).sizes)
     assert (steps, sequential, B) == (80, 40, 6)
+
+
+def test_kernels_tool_times_flax_layers_and_fused_kernels(tmp_path, capsys):
+    """`speed kernels` on a small critic: a row for flax's layers (with and without gemm_reductions) and one per
+    fused launch, each with its timings and its error against the float32 layers, appended to --out; a bad
+    launch or width exits 2."""
+    out = tmp_path / "kernels.md"
+    assert speed.main(["kernels", "--seeds", "2", "--rows", "96", "--input", "9", "--hidden", "64,64", "--launch",
+                       "32x4,64x8", "--calls", "2", "--repeats", "1", "--out", str(out)]) == 0
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| flax") or line.startswith("| fused")]
+    assert [r.split(" | ")[:2] for r in rows] == [["| flax layers", "-"], ["| flax layers, gemm_reductions", "-"],
+                                                  ["| fused kernels", "32 x 4"], ["| fused kernels", "64 x 8"]]
+    for r in rows:
+        cells = [c.strip() for c in r.strip("|").split("|")]
+        assert float(cells[3]) > 0 and float(cells[4]) > 0, r  # forward, forward + backward us
+        assert float(cells[8]) < 2e-2, r  # y within bfloat16's rounding of the float32 layers
+    assert speed.main(["kernels", "--launch", "64"]) == 2
+    assert speed.main(["kernels", "--hidden", "300"]) == 2
+    assert "multiples of 64" in capsys.readouterr().err
