@@ -8,6 +8,7 @@
 #
 #   bash scripts/gpu_parity.sh                   # on the GPU machine, .whl carried
 #   ENV=point-robot EPOCHS=100 bash scripts/gpu_parity.sh
+# FIELDS: the config fields the settings may differ in (default: the speed options).
 set -u
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
 source scripts/gpu_env.sh || exit 1
@@ -36,7 +37,7 @@ wait_runs
 echo "all stopped at $(( $(date +%s) - t0 )) s" | tee -a "$OUT/parity.log"
 for name in "${names[@]}"; do last_epoch "$name" "$OUT/parity-$name.log" "$RUNS/$ENV-$name"; done
 for name in "${names[@]:1}"; do
-  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field matmul_precision,compute_dtype,pad_hidden_to \
+  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field "${FIELDS:-matmul_precision,compute_dtype,pad_hidden_to,gemm_reductions,fused_critics}" \
     --epochs "$EPOCHS" --out "$OUT/parity-$ENV-$name" 2>&1 | tail -14
 done
 dirs=(); for name in "${names[@]}"; do dirs+=("$RUNS/$ENV-$name"); done
