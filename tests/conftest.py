@@ -34,6 +34,20 @@ def tiny_config(env_name="point-robot", algo="globex", **overrides):
     return make_config(env_name, algo, "tiny", overrides, episode_length=env.episode_length), env
 
 
+def three_updates(**overrides):
+    """(state, metrics) after three jitted GLOBEX (or `algo=`) updates of a tiny point-robot run from its initial
+    state (key 0; update keys 10, 11, 12): what a speed option's tests compare with the option on and off."""
+    cfg, env = tiny_config(**overrides)
+    trainer = Trainer(cfg, env)
+    key = jax.random.PRNGKey(0)
+    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
+    state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
+    update, hyper = jax.jit(trainer.update), Hyper.from_config(cfg)
+    for i in range(3):
+        state, metrics = update(state, hyper, jax.random.PRNGKey(10 + i))
+    return state, metrics
+
+
 class TinySetup:
     """A tiny GLOBEX run on the point robot: trainer, jitted pieces and an initial state."""
 

@@ -13,10 +13,9 @@ import pytest
 
 from experiments.speed import matmul_flops
 from globex_jax import kernels
-from globex_jax.config import ConfigError, Hyper, coerce_value, validate
+from globex_jax.config import ConfigError, coerce_value, validate
 from globex_jax.networks import Networks
-from globex_jax.trainer import Trainer
-from tests.conftest import tiny_config
+from tests.conftest import three_updates, tiny_config
 from tests.test_gemm_reductions import _assert_trees_close, _assert_trees_equal
 
 SEEDS = 2
@@ -179,18 +178,8 @@ def test_fused_mlp_refuses_what_it_cannot_run():
 def test_trainer_updates_match():
     """Three jitted GLOBEX updates (every loss) from the same state with the flag on follow the flag-off run
     within bfloat16's rounding."""
-    runs = []
-    for fused in (False, True):
-        cfg, env = tiny_config(pad_hidden_to=64, compute_dtype="bfloat16", fused_critics=fused)
-        trainer = Trainer(cfg, env)
-        key = jax.random.PRNGKey(0)
-        train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-        state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
-        update, hyper = jax.jit(trainer.update), Hyper.from_config(cfg)
-        for i in range(3):
-            state, metrics = update(state, hyper, jax.random.PRNGKey(10 + i))
-        runs.append((state, metrics))
-    (s0, m0), (s1, m1) = runs
+    (s0, m0), (s1, m1) = (three_updates(pad_hidden_to=64, compute_dtype="bfloat16", fused_critics=fused)
+                          for fused in (False, True))
     for k in m0:
         np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=5e-2, atol=2e-2, err_msg=k)
     # Adam's first steps move each weight by about the learning rate whatever its gradient's size, so the runs

@@ -11,10 +11,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from globex_jax.config import ConfigError, Hyper, coerce_value, validate
+from globex_jax.config import ConfigError, coerce_value, validate
 from globex_jax.networks import GemmDense, Networks, xavier_normal
-from globex_jax.trainer import Trainer
-from tests.conftest import tiny_config
+from tests.conftest import three_updates, tiny_config
 
 K = 5  # input features
 SEEDS = 3
@@ -181,18 +180,7 @@ def test_the_batch_sums_compile_to_dots():
 
 def test_trainer_updates_match():
     """Three jitted GLOBEX updates (every loss) from the same state with the flag on follow the flag-off run."""
-    runs = []
-    for gemm in (False, True):
-        cfg, env = tiny_config(gemm_reductions=gemm)
-        trainer = Trainer(cfg, env)
-        key = jax.random.PRNGKey(0)
-        train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-        state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
-        update, hyper = jax.jit(trainer.update), Hyper.from_config(cfg)
-        for i in range(3):
-            state, metrics = update(state, hyper, jax.random.PRNGKey(10 + i))
-        runs.append((state, metrics))
-    (s0, m0), (s1, m1) = runs
+    (s0, m0), (s1, m1) = (three_updates(gemm_reductions=gemm) for gemm in (False, True))
     for k in m0:
         np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=1e-4, atol=1e-6, err_msg=k)
     _assert_trees_close(s1.params, s0.params, rtol=1e-4, atol=1e-6)

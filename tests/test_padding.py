@@ -7,10 +7,9 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from globex_jax.config import ConfigError, Hyper, validate
+from globex_jax.config import ConfigError, validate
 from globex_jax.networks import Networks, padded
-from globex_jax.trainer import Trainer
-from tests.conftest import tiny_config
+from tests.conftest import three_updates, tiny_config
 
 PAD = 24  # the tiny preset's widths (16, 32, ...) are not multiples of it, so every hidden layer grows
 
@@ -56,17 +55,7 @@ def test_padded_networks_start_from_the_unpadded_values_and_compute_the_same_fun
 def test_padded_updates_match_and_keep_the_extra_units_at_zero(algo):
     """Three fused updates from the same initial state: the real blocks follow the unpadded run, the padded
     units' weights, biases and Adam moments stay exactly zero."""
-    runs = {}
-    for pad in (0, PAD):
-        cfg, env = tiny_config(algo=algo, pad_hidden_to=pad)
-        trainer = Trainer(cfg, env)
-        key = jax.random.PRNGKey(0)
-        train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-        state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
-        update, hyper = jax.jit(trainer.update), Hyper.from_config(cfg)
-        for i in range(3):
-            state, metrics = update(state, hyper, jax.random.PRNGKey(10 + i))
-        runs[pad] = state, metrics
+    runs = {pad: three_updates(algo=algo, pad_hidden_to=pad) for pad in (0, PAD)}
     (s0, m0), (sp, mp) = runs[0], runs[PAD]
     for k in m0:
         np.testing.assert_allclose(float(mp[k]), float(m0[k]), rtol=2e-3, atol=1e-4, err_msg=k)
