@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from jax.experimental import pallas as pl
 from jax.experimental.pallas import triton as pltriton
 
+
 def _env_power_of_two(name: str, default: int, low: int, high: int) -> int:
     """An integer from the environment variable `name` (default when unset): a power of two in [low, high]."""
     raw = os.environ.get(name, "")
@@ -47,9 +48,9 @@ def _env_power_of_two(name: str, default: int, low: int, high: int) -> int:
 
 
 TILE = 64
-# A program's rows. Every program reads all of the weights (from L2 at these sizes: a 320-wide layer's bfloat16
-# kernel is 200 KB, more than an SM's shared memory), so more rows a program means fewer weight reads and more
-# registers. GLOBEX_FUSED_BLOCK_ROWS and GLOBEX_FUSED_WARPS (Triton's warps a program) override the defaults, for
+# A program's rows. Every program reads all of the weights (from L2 at these sizes: three 320-wide layers'
+# bfloat16 kernels are 600 KB, against an SM's 228 KB of shared memory), so more rows a program means fewer weight
+# reads and more registers. GLOBEX_FUSED_BLOCK_ROWS and GLOBEX_FUSED_WARPS (Triton's warps a program) override the defaults, for
 # tuning on a GPU with experiments.speed; neither changes a row's arithmetic.
 BLOCK_ROWS = _env_power_of_two("GLOBEX_FUSED_BLOCK_ROWS", 64, 16, 256)
 # 8 warps share a block's tiles (the forward pass holds two layers' [64, 320] activations at once); no software
@@ -58,9 +59,10 @@ NUM_WARPS = _env_power_of_two("GLOBEX_FUSED_WARPS", 8, 1, 32)
 _SUM_ROWS = 8  # the ones operand's rows in column_sums (a GEMM's smallest useful M)
 
 
-def dot(a, b, contract, out_dtype=None):
-    """lax.dot_general contracting a's axis contract[0] with b's contract[1], at the default precision."""
-    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=None,
+def dot(a, b, contract, out_dtype=None, precision=None):
+    """lax.dot_general contracting a's axis contract[0] with b's contract[1] (at the default precision unless
+    `precision` says)."""
+    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=precision,
                                preferred_element_type=out_dtype)
 
 
@@ -68,8 +70,7 @@ def _tile_dot(a, b, contract):
     """A tile product inside a kernel, float32 accumulation. Float32 tiles are multiplied in full precision
     (Triton's default for them is TF32); bfloat16 tiles as they are."""
     precision = jax.lax.Precision.HIGHEST if a.dtype == jnp.float32 else None
-    return jax.lax.dot_general(a, b, (((contract[0],), (contract[1],)), ((), ())), precision=precision,
-                               preferred_element_type=jnp.float32)
+    return dot(a, b, contract, jnp.float32, precision)
 
 
 def column_sums(a, out_dtype=None):
