@@ -26,25 +26,6 @@ from mujoco import mjx
 from envs.base import EnvState, MetaEnv
 
 
-def frames_unroll() -> int:
-    """How many of a control step's physics frames one loop iteration runs (`GLOBEX_UNROLL_FRAMES`; default 1).
-
-    A speed knob only: the frames are the same mjx.step calls in the same order. Unrolling them lets XLA fuse
-    across frames and drops the loop's per-iteration cost (on a GPU a while loop reads its predicate back to the
-    host each iteration), at the price of a longer compile. 0 unrolls every frame.
-    """
-    raw = os.environ.get("GLOBEX_UNROLL_FRAMES", "").strip()
-    if not raw:
-        return 1
-    try:
-        value = int(raw)
-    except ValueError:
-        value = -1
-    if value < 0:
-        raise ValueError(f"GLOBEX_UNROLL_FRAMES={raw!r}: expected an integer >= 0 (0: unroll every frame; 1: a loop)")
-    return value
-
-
 def asset_path(xml: str) -> str:
     """The MJCF file `xml` that ships with brax (SPEC section 5)."""
     return os.path.join(os.path.dirname(brax.__file__), "envs", "assets", xml)
@@ -144,7 +125,6 @@ class MjxEnv(MetaEnv):
         self.mjx_model = mjx.put_model(self.mj_model, impl="jax")
         self.timestep = float(self.mj_model.opt.timestep)
         self.dt = self.timestep * self.n_frames
-        self.unroll_frames = frames_unroll()
         self.torso_id = body_id(self.mj_model, self.torso)
         self.init_qpos = jnp.asarray(self._init_qpos(self.mj_model))
         lo, hi = self.mj_model.actuator_ctrlrange.T
@@ -234,9 +214,7 @@ class MjxEnv(MetaEnv):
     def physics_step(self, model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         """`n_frames` raw mjx.step calls at a fixed ctrl (the throughput floor)."""
         data = data.replace(ctrl=ctrl)
-        unroll = self.unroll_frames or self.n_frames
-        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx.step(model, d), data,
-                                 unroll=min(unroll, self.n_frames))
+        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx.step(model, d), data)
 
     def step(self, state, action, task):
         model = self.task_model(task)

@@ -1119,15 +1119,6 @@ def fused_words(cfg) -> str:
     return f", fused_critics true (block rows {kernels.BLOCK_ROWS}, warps {kernels.NUM_WARPS})"
 
 
-def unroll_words(env) -> str:
-    """The config line's words for GLOBEX_UNROLL_FRAMES, where it changes an MJX env's frame loop."""
-    unroll = getattr(env, "unroll_frames", 1)
-    if unroll == 1:
-        return ""
-    n = env.n_frames
-    return f", physics frames unrolled {min(unroll or n, n)} of {n} (GLOBEX_UNROLL_FRAMES={unroll})"
-
-
 def run_trainer(args) -> int:
     from globex_jax.algos import make_trainer
     from globex_jax.networks import padded
@@ -1222,7 +1213,7 @@ def run_trainer(args) -> int:
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
         f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
-        f"{fused_words(cfg)}{unroll_words(env)}; {cfg.epochs} epochs of "
+        f"{fused_words(cfg)}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
         f"rl_hidden {'-'.join(map(str, cfg.rl_hidden))}), evaluation of {cfg.num_test_tasks} test tasks "

@@ -541,17 +541,3 @@ def test_parity_x64(x64_results, name):
 
 if __name__ == "__main__":
     _x64_main(sys.argv[1:])
-
-
-def test_frames_unroll_reads_and_refuses(monkeypatch):
-    from envs.mjx_base import frames_unroll
-
-    monkeypatch.delenv("GLOBEX_UNROLL_FRAMES", raising=False)
-    assert frames_unroll() == 1
-    for raw, value in (("0", 0), ("5", 5), (" 2 ", 2)):
-        monkeypatch.setenv("GLOBEX_UNROLL_FRAMES", raw)
-        assert frames_unroll() == value
-    for raw in ("-1", "all", "1.5"):
-        monkeypatch.setenv("GLOBEX_UNROLL_FRAMES", raw)
-        with pytest.raises(ValueError, match="GLOBEX_UNROLL_FRAMES"):
-            frames_unroll()
