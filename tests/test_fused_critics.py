@@ -78,7 +78,12 @@ def test_fused_mlp_under_vmap():
     np.testing.assert_allclose(v, v_ref, rtol=1e-5)
     _assert_trees_close(g, g_ref, rtol=1e-4, atol=1e-5)
     one = _value_and_grads(kernels.fused_mlp, x[1], *jax.tree.map(lambda a: a[1], (ks, bs)), jnp.float32)
-    _assert_trees_close(jax.tree.map(lambda a: a[1], (v, g)), one, rtol=1e-6, atol=1e-7)
+    # The interpreter (CPU) gives the slice exactly; on a GPU the weight gradients are XLA GEMMs, batched over the
+    # seeds under vmap, whose float32 sums may run in another order (measured on an H100: 3.3e-6 relative, one
+    # element in 8192).
+    tight = jax.default_backend() != "gpu"
+    _assert_trees_close(jax.tree.map(lambda a: a[1], (v, g)), one, rtol=1e-6 if tight else 1e-5,
+                        atol=1e-7 if tight else 1e-6)
 
 
 def test_fused_mlp_in_bfloat16_is_within_rounding():
