@@ -1652,8 +1652,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hidden", default="320,320,320", help="hidden widths, multiples of 64 (default 320,320,320)")
     p.add_argument("--dtype", default="bfloat16", help="compute dtype (default bfloat16)")
     p.add_argument("--matmul-precision", default="high", help="jax_default_matmul_precision (default high)")
-    p.add_argument("--launch", default="64x8", metavar="ROWSxWARPS,...",
-                   help="the fused kernels' launches to time, e.g. 64x8,128x8,128x16 (default 64x8)")
+    p.add_argument("--launch", default="64x4", metavar="ROWSxWARPS,...",
+                   help="the fused kernels' launches to time, e.g. 64x4,128x8,128x16 (default 64x4, the trainer's)")
     p.add_argument("--calls", type=int, default=50, help="dependent calls a timed loop (default 50)")
     p.add_argument("--repeats", type=int, default=5, help="timed loops, best kept (default 5)")
     p.add_argument("--out", default="", metavar="FILE",

@@ -53,9 +53,10 @@ TILE = 64
 # reads and more registers. GLOBEX_FUSED_BLOCK_ROWS and GLOBEX_FUSED_WARPS (Triton's warps a program) override the defaults, for
 # tuning on a GPU with experiments.speed; neither changes a row's arithmetic.
 BLOCK_ROWS = _env_power_of_two("GLOBEX_FUSED_BLOCK_ROWS", 64, 16, 256)
-# 8 warps share a block's tiles (the forward pass holds two layers' [64, 320] activations at once); no software
-# pipelining (the kernels have no loops: every tile product is unrolled).
-NUM_WARPS = _env_power_of_two("GLOBEX_FUSED_WARPS", 8, 1, 32)
+# 4 warps share a block's tiles; no software pipelining (the kernels have no loops: every tile product is
+# unrolled). On an H100 (the critic's MLP, 5 seeds x 4096 rows, 320 wide, bf16; BENCHMARKS.md section 2.11) 64 rows
+# x 4 warps took 323.8 us forward + backward, 64 x 8 386.2 us, 128 x 8 324.9 us, 128 x 16 472.2 us.
+NUM_WARPS = _env_power_of_two("GLOBEX_FUSED_WARPS", 4, 1, 32)
 _SUM_ROWS = 8  # the ones operand's rows in column_sums (a GEMM's smallest useful M)
 
 
