@@ -7,7 +7,7 @@
 #   bash scripts/gpu_wholerun.sh            # last call: --resume to the end (epoch 200)
 #
 # RUN_NAME (cv-whole) names the GPU run's directory, GPU_ALGO (globex) its algorithm and GPU_SEEDS (0) its seeds;
-# GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5),
+# GPU_SET adds flags to a fresh GPU run (e.g. "--set matmul_precision=high"). GPU_ENV / GPU_PRESET (cheetah-vel / paper), GPU_CORES (0-5; every core when CPU_JOBS=0),
 # CPU_CORE0 (6), CPU_CORES_ALL (one core list for every job), CPU_PRESET and CPU_EPOCHS change the defaults, for
 # a check of the script on a small machine.
 # The run dir and the persistent compilation cache live under $RUNS (ignored, kept between calls on a warm
@@ -23,7 +23,9 @@ set -u
 OUT=${OUT:-runs/gpu}; RUNS=${RUNS:-runs}; mkdir -p "$OUT" "$RUNS"; OUT=$(cd "$OUT" && pwd)
 export PYTHONUNBUFFERED=1
 RUN=$RUNS/${RUN_NAME:-cv-whole}; CACHE=$RUNS/xla-cache; LIMIT=${LIMIT:-540}
-GPU_CORES=${GPU_CORES:-0-5}; CPU_CORE0=${CPU_CORE0:-6}; GPU_ENV=${GPU_ENV:-cheetah-vel}; GPU_PRESET=${GPU_PRESET:-paper}
+# the GPU process gets cores 0-5 beside the CPU jobs, and every core without them (CPU_JOBS=0: XLA's compile uses them)
+if [ "${CPU_JOBS:-5}" -gt 0 ]; then GPU_CORES=${GPU_CORES:-0-5}; else GPU_CORES=${GPU_CORES:-0-$(( $(nproc) - 1 ))}; fi
+CPU_CORE0=${CPU_CORE0:-6}; GPU_ENV=${GPU_ENV:-cheetah-vel}; GPU_PRESET=${GPU_PRESET:-paper}
 t0=$(date +%s)
 since() { echo "[$1 at $(( $(date +%s) - t0 )) s]" | tee -a "$OUT/wholerun.log"; }
 nvidia-smi -L 2>/dev/null | tee -a "$OUT/wholerun.log"
