@@ -1213,6 +1213,7 @@ def run_trainer(args) -> int:
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
         f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
+        f"{', paired_critics true' if cfg.paired_critics else ''}"
         f"{fused_words(cfg)}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "

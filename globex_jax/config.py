@@ -149,6 +149,9 @@ class Config:
     # the critics' MLPs (Q1, Q2, V, target V) as fused Pallas kernels (globex_jax/kernels.py): the same
     # parameters and function; needs compute_dtype bfloat16 and rl_hidden widths, padded, in multiples of 64
     fused_critics: bool = False
+    # Q1 and Q2 applied as one network over their stacked parameters (a vmap): the first layers as one GEMM over
+    # the shared input, the later ones as batched GEMMs; the same parameters, function and gradients
+    paired_critics: bool = False
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -501,7 +504,7 @@ def validate(cfg: Config, env: Any) -> None:
             bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
     for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding",
                  "consider_dynamics", "pair_rl_with_context_rows", "gemm_reductions",
-                 "fused_critics"):
+                 "fused_critics", "paired_critics"):
         if not isinstance(getattr(cfg, name), bool):
             bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
     if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
@@ -528,10 +531,15 @@ def validate(cfg: Config, env: Any) -> None:
             bad("gemm_reductions", f"{cfg.algo}'s networks do not use GemmDense; leave it false")
         if cfg.fused_critics:
             bad("fused_critics", f"{cfg.algo}'s critics are not fused; leave it false")
+        if cfg.paired_critics:
+            bad("paired_critics", f"{cfg.algo}'s critics are not paired; leave it false")
         _validate_metacure(cfg, env, bad)
         return
     if cfg.fused_critics is True:
         _validate_fused_critics(cfg, bad)
+        if cfg.paired_critics is True:
+            bad("paired_critics", "the fused kernels run each critic on its own; set fused_critics=false or "
+                "paired_critics=false")
     # Sampling is with replacement, but a batch larger than the buffer it is drawn from is a mistake.
     ctx_rows = max(slots(cfg.initial_steps, H), slots(cfg.prior_steps, H)) * H
     if cfg.context_batch > ctx_rows:
@@ -685,6 +693,10 @@ FIELD_DOCS: dict[str, str] = {
                      "(Triton on a GPU; an interpreter elsewhere, slow), one block of rows through every layer on "
                      "chip; the same parameters and function; needs compute_dtype=bfloat16 and rl_hidden widths, "
                      "padded, in multiples of 64 (pad_hidden_to=64); false (the default) = off; GLOBEX and PEARL",
+    "paired_critics": "speed only: Q1 and Q2 run as one vmapped network over their stacked parameters (their "
+                      "first layers one GEMM over the shared input, the later layers batched GEMMs), for larger "
+                      "matmuls; the same parameters, function and gradients; false (the default) = two networks; "
+                      "GLOBEX and PEARL, not with fused_critics",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

@@ -331,7 +331,7 @@ class Trainer:
 
         zg = self.rl_global(enc)
         sa = jnp.concatenate([rb.obs, rb.action, zg, batch.zl], -1)
-        q1, q2 = nets.q.apply(params["q1"], sa), nets.q.apply(params["q2"], sa)
+        q1, q2 = self.q_pair(params, sa)
         v_next = nets.v.apply(target_v, jnp.concatenate([rb.next_obs, jax.lax.stop_gradient(zg), batch.zl_next], -1))
         q_target = jax.lax.stop_gradient(hyper.reward_scale * rb.reward + (1.0 - rb.terminal) * hyper.gamma * v_next)
         aux["q"] = losses.q_loss(q1, q2, q_target) + poisoned["q"]
@@ -346,6 +346,17 @@ class Trainer:
             enc_loss = hyper.beta_g * aux["kl_g"]
         return enc_loss + aux["q"], (aux, jax.lax.stop_gradient(zg))
 
+    def q_pair(self, params, sa):
+        """(Q1(sa), Q2(sa)) from params["q1"], params["q2"]. With `paired_critics`, one vmapped apply over the two
+        networks' stacked parameters: XLA then runs each layer of both as one (batched) GEMM; the stack's
+        gradient hands each network its own."""
+        q = self.nets.q
+        if not self.cfg.paired_critics:
+            return q.apply(params["q1"], sa), q.apply(params["q2"], sa)
+        both = jax.tree.map(lambda a, b: jnp.stack([a, b]), params["q1"], params["q2"])
+        out = jax.vmap(q.apply, in_axes=(0, None))(both, sa)
+        return out[0], out[1]
+
     def actor_losses(self, policy_params, v_params, q_params, batch: Batch, zg_sg, poisoned: dict):
         """Eqs. 6-7 with one reparameterised a ~ pi shared by L_pi and L_V; every z is stop-gradient.
 
@@ -356,7 +367,7 @@ class Trainer:
         mean, log_std = nets.policy.apply(policy_params, s_z)
         a, log_pi = tanh_gaussian_sample(batch.key_pi, mean, log_std)
         sa = jnp.concatenate([rb.obs, a, zg_sg, batch.zl], -1)
-        min_q = jnp.minimum(nets.q.apply(q_params["q1"], sa), nets.q.apply(q_params["q2"], sa))
+        min_q = jnp.minimum(*self.q_pair(q_params, sa))
         l_pi = losses.policy_loss(log_pi, min_q) + poisoned["policy"]
         v_target = jax.lax.stop_gradient(min_q - log_pi)
         l_v = losses.v_loss(nets.v.apply(v_params, s_z), v_target) + poisoned["v"]

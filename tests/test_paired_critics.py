@@ -1,0 +1,82 @@
+"""paired_critics: Q1 and Q2 applied as one vmapped network over their stacked parameters; the same parameter
+tree, the same values and (up to summation order) the same gradients and updates as two separate applies."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from globex_jax.config import ConfigError, coerce_value, validate
+from globex_jax.trainer import Trainer
+from tests.conftest import three_updates, tiny_config
+from tests.test_gemm_reductions import _assert_trees_close
+
+
+def _q_setup(**overrides):
+    cfg, env = tiny_config(**overrides)
+    trainer = Trainer(cfg, env)
+    key = jax.random.PRNGKey(0)
+    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
+    return trainer, jax.jit(trainer.init)(key, train, test).params
+
+
+def _first_kernel(q):
+    leaves = jax.tree_util.tree_leaves_with_path(q)
+    return next(v for p, v in leaves if "kernel" in jax.tree_util.keystr(p))
+
+
+@pytest.mark.parametrize("extra", [{}, {"gemm_reductions": True, "pad_hidden_to": 8}])
+def test_paired_apply_is_the_two_applies(extra):
+    """Values and gradients (each network's parameters and the shared input) of a loss of Q1 and Q2."""
+    (t0, params), (t1, _) = _q_setup(**extra), _q_setup(paired_critics=True, **extra)
+    d = _first_kernel(params["q1"]).shape[0]
+    sa = jax.random.normal(jax.random.PRNGKey(3), (2, 7, d))
+
+    def loss(trainer):
+        def f(q, sa):
+            q1, q2 = trainer.q_pair(q, sa)
+            return jnp.sum(jnp.sin(q1)) + jnp.sum(jnp.cos(q2) * q2), (q1, q2)
+        return jax.jit(jax.value_and_grad(f, argnums=(0, 1), has_aux=True))
+
+    q = {"q1": params["q1"], "q2": params["q2"]}
+    (v0, out0), g0 = loss(t0)(q, sa)
+    (v1, out1), g1 = loss(t1)(q, sa)
+    assert out1[0].shape == out0[0].shape == (2, 7)
+    np.testing.assert_allclose(np.asarray(out1), np.asarray(out0), rtol=1e-6, atol=1e-6)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-6)
+    # the networks differ, so a mix-up of Q1 and Q2 (or of their gradients) shows
+    assert not np.allclose(np.asarray(out0[0]), np.asarray(out0[1]))
+    _assert_trees_close(g1, g0, rtol=1e-5, atol=1e-6)
+
+
+def test_trainer_updates_match():
+    """Three jitted GLOBEX updates (every loss) from the same state follow the unpaired run to float32 rounding."""
+    (s0, m0), (s1, m1) = (three_updates(paired_critics=paired) for paired in (False, True))
+    for k in m0:
+        np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=1e-4, atol=1e-5, err_msg=k)
+    _assert_trees_close(s1.params, s0.params, rtol=1e-4, atol=1e-5)
+    _assert_trees_close(s1.target_v, s0.target_v, rtol=1e-4, atol=1e-5)
+
+
+def test_pearl_updates_match():
+    (s0, m0), (s1, m1) = (three_updates(algo="pearl", paired_critics=paired) for paired in (False, True))
+    for k in m0:
+        np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=1e-4, atol=1e-5, err_msg=k)
+    _assert_trees_close(s1.params, s0.params, rtol=1e-4, atol=1e-5)
+
+
+def test_paired_critics_is_validated():
+    assert coerce_value("paired_critics", "true") is True
+    for bad in (1, "yes"):
+        with pytest.raises(ConfigError, match="paired_critics: expected true or false"):
+            validate(*tiny_config(paired_critics=bad))
+    with pytest.raises(ConfigError, match="paired_critics: the fused kernels"):
+        validate(*tiny_config(paired_critics=True, fused_critics=True, compute_dtype="bfloat16", pad_hidden_to=64))
+    for algo in ("metacure", "globex-metacure"):
+        with pytest.raises(ConfigError, match="paired_critics"):
+            validate(*tiny_config("cheetah-vel-sparse", algo=algo, paired_critics=True))
+    for algo in ("globex", "pearl"):
+        validate(*tiny_config(algo=algo, paired_critics=True, compute_dtype="bfloat16", pad_hidden_to=64,
+                              gemm_reductions=True))
