@@ -1214,6 +1214,7 @@ def run_trainer(args) -> int:
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
         f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
         f"{', paired_critics true' if cfg.paired_critics else ''}"
+        f"{', paired_encoders true' if cfg.paired_encoders else ''}"
         f"{fused_words(cfg)}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "

@@ -152,6 +152,9 @@ class Config:
     # Q1 and Q2 applied as one network over their stacked parameters (a vmap): the first layers as one GEMM over
     # the shared input, the later ones as batched GEMMs; the same parameters, function and gradients
     paired_critics: bool = False
+    # GLOBEX's MLP encoders applied together: q_g, q_l and q_l's prior on the context rows as one vmap over their
+    # stacked parameters, and q_l on the RL rows' two contexts as one apply; the same parameters and function
+    paired_encoders: bool = False
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -504,7 +507,7 @@ def validate(cfg: Config, env: Any) -> None:
             bad(name, f"got {getattr(cfg, name)!r}; allowed: {', '.join(allowed)}")
     for name in ("first_posterior_from_prior", "sample_global_embedding", "sample_local_embedding",
                  "consider_dynamics", "pair_rl_with_context_rows", "gemm_reductions",
-                 "fused_critics", "paired_critics"):
+                 "fused_critics", "paired_critics", "paired_encoders"):
         if not isinstance(getattr(cfg, name), bool):
             bad(name, f"expected true or false, got {getattr(cfg, name)!r}")
     if cfg.use_next_obs_in_context is not None and not isinstance(cfg.use_next_obs_in_context, bool):
@@ -533,8 +536,13 @@ def validate(cfg: Config, env: Any) -> None:
             bad("fused_critics", f"{cfg.algo}'s critics are not fused; leave it false")
         if cfg.paired_critics:
             bad("paired_critics", f"{cfg.algo}'s critics are not paired; leave it false")
+        if cfg.paired_encoders:
+            bad("paired_encoders", f"{cfg.algo}'s encoders are not paired; leave it false")
         _validate_metacure(cfg, env, bad)
         return
+    if cfg.paired_encoders is True and (cfg.algo != "globex" or cfg.local_encoder != "mlp"):
+        bad("paired_encoders", "pairs GLOBEX's two MLP encoders (algo=globex, local_encoder=mlp); got "
+            f"algo={cfg.algo}, local_encoder={cfg.local_encoder}")
     if cfg.fused_critics is True:
         _validate_fused_critics(cfg, bad)
         if cfg.paired_critics is True:
@@ -697,6 +705,10 @@ FIELD_DOCS: dict[str, str] = {
                       "first layers one GEMM over the shared input, the later layers batched GEMMs), for larger "
                       "matmuls; the same parameters, function and gradients; false (the default) = two networks; "
                       "GLOBEX and PEARL, not with fused_critics",
+    "paired_encoders": "speed only: GLOBEX's MLP encoders run together, q_g, q_l and q_l's prior on the context "
+                       "rows as one vmapped network over their stacked parameters, and q_l on the RL rows' two "
+                       "contexts as one apply, for fewer and larger matmuls; the same parameters and function; "
+                       "false (the default) = each apply on its own; GLOBEX with local_encoder=mlp",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

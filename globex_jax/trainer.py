@@ -218,17 +218,13 @@ class Trainer:
         if self.gru:
             zl, zl_next = self.gru_rl_local(state.params, rb, ks[5], jax.random.fold_in(ks[5], 1))
         else:
-            # The RL rows' local embeddings: z_l ~ q_l(.|c_{t-1}) and z_l' ~ q_l(.|c_t), both stop-gradient.
-            zl = self.agent.local_from_context(state.params, ks[5], rb.prev_context)
+            zl, zl_next = self.mlp_rl_local(state.params, rb, ks[5], jax.random.fold_in(ks[5], 1))
         if self.globex and cfg.local_init == "normal":
             fresh = embedding_input(ks[6], jnp.zeros((M, B, L)), jnp.ones((M, B, L)), cfg.sample_local_embedding)
             zl = jnp.where(rb.is_first[..., None] > 0, fresh, zl)
         if self.gru:  # the context batch: whole segments of consecutive rows (README, the GRU local encoder)
             ctx = replay.sample_segments(state.ctx, ks[1], tasks, *self.segments, self.sizes.H)
         else:
-            k_next = jax.random.fold_in(ks[5], 1)
-            c_next = transition_context(rb, self.use_next_obs)
-            zl_next = self.agent.local_from_context(state.params, k_next, c_next)
             ctx = replay.sample(state.ctx, ks[1], tasks, N)
         return Batch(
             ctx=ctx, rl=rb,
@@ -236,6 +232,17 @@ class Trainer:
             zl=jax.lax.stop_gradient(zl), zl_next=jax.lax.stop_gradient(zl_next),
             key_pi=jax.random.fold_in(ks[6], 1),
         )
+
+    def mlp_rl_local(self, params, rb, key, key_next):
+        """The RL rows' z_l ~ q_l(.|c_{t-1}) and z_l' ~ q_l(.|c_t) [M, B, .] with the MLP local encoder (empty for
+        PEARL; the batch stops their gradient). With `paired_encoders`, q_l runs once over both contexts' rows."""
+        c_next = transition_context(rb, self.use_next_obs)
+        if not self.cfg.paired_encoders:
+            return (self.agent.local_from_context(params, key, rb.prev_context),
+                    self.agent.local_from_context(params, key_next, c_next))
+        mu, var = self.nets.enc_l.apply(params["enc_l"], jnp.stack([rb.prev_context, c_next]))
+        sample = self.cfg.sample_local_embedding
+        return embedding_input(key, mu[0], var[0], sample), embedding_input(key_next, mu[1], var[1], sample)
 
     def gru_rl_local(self, params, rb, key, key_next):
         """The RL rows' z_l and z_l' [M, B, .] with the GRU local encoder (the batch stops their gradient).
@@ -272,6 +279,8 @@ class Trainer:
             c = self.context_rows(c_seg)
         else:
             c = transition_context(batch.ctx, self.use_next_obs)
+        if self.cfg.paired_encoders:
+            return self._encode_paired(params, c, batch)
         mu_g, var_g = product_of_gaussians(*self.nets.enc_g.apply(params["enc_g"], c))
         out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * batch.eps_g)
         if self.gru:
@@ -284,6 +293,20 @@ class Trainer:
         elif self.globex:
             mu_l, var_l = self.nets.enc_l.apply(params["enc_l"], c)
             out.update(mu_l=mu_l, var_l=var_l, z_l=mu_l + jnp.sqrt(var_l) * batch.eps_l)
+        return out
+
+    def _encode_paired(self, params, c, batch: Batch) -> dict:
+        """encode's MLP path as one vmapped GaussianEncoder over stacked parameters (q_g and q_l share the
+        architecture): q_g(c), q_l(c) and, with local_prior=previous, q_l's prior q_l(c_{t-1}) (mu_lp, var_lp)."""
+        prior = self.cfg.local_prior == "previous"
+        nets = [params["enc_g"], params["enc_l"]] + [params["enc_l"]] * prior
+        inputs = [c, c] + [batch.ctx.prev_context] * prior
+        mu, var = jax.vmap(self.nets.enc_g.apply)(jax.tree.map(lambda *a: jnp.stack(a), *nets), jnp.stack(inputs))
+        mu_g, var_g = product_of_gaussians(mu[0], var[0])
+        out = dict(mu_g=mu_g, var_g=var_g, z_g=mu_g + jnp.sqrt(var_g) * batch.eps_g,
+                   mu_l=mu[1], var_l=var[1], z_l=mu[1] + jnp.sqrt(var[1]) * batch.eps_l)
+        if prior:
+            out.update(mu_lp=mu[2], var_lp=var[2])
         return out
 
     def club_loss(self, club_params, enc: dict):
@@ -318,7 +341,7 @@ class Trainer:
                 -1,
             )
             aux["transition"] = losses.transition_loss(recon, target, self.context_sizes) + poisoned["transition"]
-            if cfg.local_prior == "previous" and self.gru:  # the GRU's q_l at t - 1
+            if cfg.local_prior == "previous" and "mu_lp" in enc:  # the GRU's (or the paired encoders') q_l at t - 1
                 mu_p, var_p = enc["mu_lp"], enc["var_lp"]
             elif cfg.local_prior == "previous":
                 mu_p, var_p = nets.enc_l.apply(params["enc_l"], cb.prev_context)

@@ -37,7 +37,7 @@ wait_runs
 echo "all stopped at $(( $(date +%s) - t0 )) s" | tee -a "$OUT/parity.log"
 for name in "${names[@]}"; do last_epoch "$name" "$OUT/parity-$name.log" "$RUNS/$ENV-$name"; done
 for name in "${names[@]:1}"; do
-  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field "${FIELDS:-matmul_precision,compute_dtype,pad_hidden_to,gemm_reductions,fused_critics,paired_critics}" \
+  python3 -m experiments.parity "$RUNS/$ENV-${names[0]}" "$RUNS/$ENV-$name" --field "${FIELDS:-matmul_precision,compute_dtype,pad_hidden_to,gemm_reductions,fused_critics,paired_critics,paired_encoders}" \
     --epochs "$EPOCHS" --out "$OUT/parity-$ENV-$name" 2>&1 | tail -14
 done
 dirs=(); for name in "${names[@]}"; do dirs+=("$RUNS/$ENV-$name"); done

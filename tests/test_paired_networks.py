@@ -1,5 +1,7 @@
-"""paired_critics: Q1 and Q2 applied as one vmapped network over their stacked parameters; the same parameter
-tree, the same values and (up to summation order) the same gradients and updates as two separate applies."""
+"""paired_critics and paired_encoders: networks of one architecture applied as one vmapped network over their
+stacked parameters (Q1 and Q2; q_g, q_l and q_l's prior), and one network's applies on several inputs as one
+apply; the same parameter tree, the same values and (up to summation order) the same gradients and updates as
+the separate applies."""
 
 from __future__ import annotations
 
@@ -8,7 +10,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from globex_jax.config import ConfigError, coerce_value, validate
+from globex_jax.config import ConfigError, Hyper, coerce_value, validate
 from globex_jax.trainer import Trainer
 from tests.conftest import three_updates, tiny_config
 from tests.test_gemm_reductions import _assert_trees_close
@@ -65,6 +67,59 @@ def test_pearl_updates_match():
     for k in m0:
         np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=1e-4, atol=1e-5, err_msg=k)
     _assert_trees_close(s1.params, s0.params, rtol=1e-4, atol=1e-5)
+
+
+def _dots(**overrides) -> int:
+    """dot_general equations in the jaxpr of one GLOBEX update (a tiny point-robot config)."""
+    cfg, env = tiny_config(**overrides)
+    trainer = Trainer(cfg, env)
+    key = jax.random.PRNGKey(0)
+    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
+    state = jax.jit(trainer.init)(key, train, test)
+    jaxpr = jax.make_jaxpr(trainer.update)(state, Hyper.from_config(cfg), key)
+
+    def count(j):
+        n = 0
+        for e in j.eqns:
+            n += e.primitive.name == "dot_general"
+            for sub in jax.core.jaxprs_in_params(e.params):
+                n += count(sub)
+        return n
+
+    return count(jaxpr.jaxpr)
+
+
+def test_pairing_merges_the_matmuls():
+    """Each option takes matmuls out of the update: the pairs' layers run as one (batched) product."""
+    base = _dots()
+    assert _dots(paired_critics=True) < base
+    assert _dots(paired_encoders=True) < base
+    assert _dots(paired_critics=True, paired_encoders=True) < min(_dots(paired_critics=True),
+                                                                  _dots(paired_encoders=True))
+
+
+@pytest.mark.parametrize("extra", [{}, {"local_prior": "normal", "local_init": "normal"},
+                                   {"sample_local_embedding": False, "gemm_reductions": True}])
+def test_paired_encoders_updates_match(extra):
+    """Three jitted GLOBEX updates (every loss) from the same state follow the unpaired run to float32 rounding."""
+    (s0, m0), (s1, m1) = (three_updates(paired_encoders=paired, **extra) for paired in (False, True))
+    for k in m0:
+        np.testing.assert_allclose(float(m1[k]), float(m0[k]), rtol=1e-4, atol=1e-5, err_msg=k)
+    _assert_trees_close(s1.params, s0.params, rtol=1e-4, atol=1e-5)
+
+
+def test_paired_encoders_is_validated():
+    assert coerce_value("paired_encoders", "true") is True
+    with pytest.raises(ConfigError, match="paired_encoders: expected true or false"):
+        validate(*tiny_config(paired_encoders="yes"))
+    with pytest.raises(ConfigError, match="paired_encoders: pairs GLOBEX's two MLP encoders.*algo=pearl"):
+        validate(*tiny_config(algo="pearl", paired_encoders=True))
+    with pytest.raises(ConfigError, match="paired_encoders: .*local_encoder=gru"):
+        validate(*tiny_config(local_encoder="gru", paired_encoders=True))
+    for algo in ("metacure", "globex-metacure"):
+        with pytest.raises(ConfigError, match="paired_encoders"):
+            validate(*tiny_config("cheetah-vel-sparse", algo=algo, paired_encoders=True))
+    validate(*tiny_config(paired_encoders=True, paired_critics=True, gemm_reductions=True, pad_hidden_to=8))
 
 
 def test_paired_critics_is_validated():
