@@ -6,6 +6,7 @@ the separate applies."""
 from __future__ import annotations
 
 import jax
+import jax.extend.core
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -82,7 +83,7 @@ def _dots(**overrides) -> int:
         n = 0
         for e in j.eqns:
             n += e.primitive.name == "dot_general"
-            for sub in jax.core.jaxprs_in_params(e.params):
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
                 n += count(sub)
         return n
 
