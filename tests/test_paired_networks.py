@@ -11,18 +11,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from globex_jax.config import ConfigError, Hyper, coerce_value, validate
-from globex_jax.trainer import Trainer
-from tests.conftest import three_updates, tiny_config
+from globex_jax.config import ConfigError, coerce_value, validate
+from tests.conftest import TinySetup, three_updates, tiny_config
 from tests.test_gemm_reductions import _assert_trees_close
 
 
 def _q_setup(**overrides):
-    cfg, env = tiny_config(**overrides)
-    trainer = Trainer(cfg, env)
-    key = jax.random.PRNGKey(0)
-    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-    return trainer, jax.jit(trainer.init)(key, train, test).params
+    t = TinySetup(**overrides)
+    return t.trainer, t.state.params
 
 
 def _first_kernel(q):
@@ -72,12 +68,8 @@ def test_pearl_updates_match():
 
 def _dots(**overrides) -> int:
     """dot_general equations in the jaxpr of one GLOBEX update (a tiny point-robot config)."""
-    cfg, env = tiny_config(**overrides)
-    trainer = Trainer(cfg, env)
-    key = jax.random.PRNGKey(0)
-    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-    state = jax.jit(trainer.init)(key, train, test)
-    jaxpr = jax.make_jaxpr(trainer.update)(state, Hyper.from_config(cfg), key)
+    t = TinySetup(**overrides)
+    jaxpr = jax.make_jaxpr(t.trainer.update)(t.state, t.hyper, jax.random.PRNGKey(0))
 
     def count(j):
         n = 0
