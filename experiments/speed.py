@@ -1110,6 +1110,10 @@ def _num(x: float, spec: str, none: str = "n/a") -> str:
     return format(x, spec) if x is not None and np.isfinite(x) else none
 
 
+# the speed options that are on/off switches, named on a table's config line when on (fused_critics: fused_words)
+SPEED_SWITCHES = ("gemm_reductions", "paired_critics", "paired_encoders")
+
+
 def fused_words(cfg) -> str:
     """The config line's words for fused_critics: its kernels' launch (GLOBEX_FUSED_* may change it)."""
     if not cfg.fused_critics:
@@ -1212,9 +1216,7 @@ def run_trainer(args) -> int:
         f"- command: `{command}`; git commit: {git_commit()}",
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
-        f"{', gemm_reductions true' if cfg.gemm_reductions else ''}"
-        f"{', paired_critics true' if cfg.paired_critics else ''}"
-        f"{', paired_encoders true' if cfg.paired_encoders else ''}"
+        f"{''.join(f', {name} true' for name in SPEED_SWITCHES if getattr(cfg, name))}"
         f"{fused_words(cfg)}; {cfg.epochs} epochs of "
         f"{slots_words}, "
         f"{cfg.grad_steps_per_epoch} gradient steps (meta_batch {cfg.meta_batch}, batch {cfg.batch_size}, "
