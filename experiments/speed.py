@@ -596,6 +596,29 @@ def trip_count(inst: HloInstruction) -> int | None:
     return int(m.group(1)) if m else None
 
 
+_LIBRARY_GEMM = re.compile(r'custom_call_target="__cublas\$(?:gemm|lt\$matmul)')
+
+
+def _array_dims(shape: str) -> list[int]:
+    """The dimensions of an HLO array shape's text (`bf16[5,4096,320]{2,1,0}` -> [5, 4096, 320])."""
+    m = _ARRAY_SHAPE.search(shape)
+    if not m:
+        return []
+    return [int(d) for d in m.group(2).replace("<=", "").split(",") if d.strip()]
+
+
+def _hlo_dims(attrs: str, key: str) -> list[int]:
+    """A dot's dimension list attribute (`lhs_contracting_dims={2}`), [] where absent."""
+    m = re.search(re.escape(key) + r"=\{([\d,\s]*)\}", attrs)
+    return [int(d) for d in m.group(1).split(",") if d.strip()] if m else []
+
+
+def _json_dims(attrs: str, key: str) -> list[int]:
+    """A library GEMM's dimension list in its backend_config (`"lhs_contracting_dimensions":["1"]`)."""
+    m = re.search('"' + re.escape(key) + r'":\[([^\]]*)\]', attrs)
+    return [int(d.strip().strip('"')) for d in m.group(1).split(",") if d.strip()] if m else []
+
+
 @dataclass
 class StepBytes:
     per_step: float  # bytes of one gradient step
@@ -747,6 +770,64 @@ class HloBytes:
                 found += self.outer_loops(i.attr("to_apply") or i.attr("calls"))
         return found
 
+    # -- matmul flops (the work XLA runs after its own passes, CSE among them)
+    def instruction_flops(self, inst: HloInstruction, shapes: dict[str, str]) -> float:
+        """Matmul flops of one execution of an instruction, called computations excluded: a `dot` (at the top
+        level or inside a fusion: XLA's GEMM fusions), or a library GEMM (a cuBLAS / cuBLASLt custom-call,
+        whose dimension numbers are in its backend_config); 0 for anything else."""
+        if inst.opcode == "dot":
+            dims = [_hlo_dims(inst.attrs, f"{side}_{kind}_dims")
+                    for side in ("lhs", "rhs") for kind in ("batch", "contracting")]
+        elif inst.opcode == "custom-call" and _LIBRARY_GEMM.search(inst.attrs):
+            dims = [_json_dims(inst.attrs, f"{side}_{kind}_dimensions")
+                    for side in ("lhs", "rhs") for kind in ("batch", "contracting")]
+        else:
+            return 0.0
+        if len(inst.operands) < 2:
+            return 0.0
+        lhs, rhs = (_array_dims(shapes.get(o, "")) for o in inst.operands[:2])
+        if inst.opcode == "custom-call" and '"dot_dimension_numbers"' not in inst.attrs and len(rhs) >= 2:
+            # no dimension numbers given: a GEMM [..., M, K] x [..., K, N], the leading dimensions batched
+            dims = [[], [], list(range(len(rhs) - 2)), [len(rhs) - 2]]
+        _, _, rb, rc = dims
+        free = [d for i, d in enumerate(rhs) if i not in rb and i not in rc]
+        return 2.0 * float(np.prod(lhs)) * float(np.prod(free))
+
+    def computation_flops(self, comp: str) -> float:
+        """Matmul flops of one execution of a computation: its instructions, fusions' computations (once a
+        fusion), while loops times their known trip counts (once where unknown), the largest branch."""
+        key = "flops:" + comp
+        if key not in self._memo:
+            shapes = {i.name: i.shape for i in self.comps[comp]}
+            total = 0.0
+            for i in self.comps[comp]:
+                total += self.instruction_flops(i, shapes)
+                op = i.opcode
+                if op == "fusion" and i.attr("calls") in self.comps:
+                    total += self.computation_flops(i.attr("calls"))
+                elif op == "while":
+                    trips = trip_count(i) or 1
+                    total += trips * (self.computation_flops(i.attr("body")) +
+                                      self.computation_flops(i.attr("condition")))
+                elif op == "conditional":
+                    branches = i.called("branch_computations") or [
+                        c for c in (i.attr("true_computation"), i.attr("false_computation")) if c]
+                    total += max((self.computation_flops(b) for b in branches), default=0.0)
+                elif op == "call" or (op.endswith("-start") and i.attr("calls")):
+                    total += self.computation_flops(i.attr("to_apply") or i.attr("calls"))
+            self._memo[key] = total
+        return self._memo[key]
+
+    def step_flops(self, steps: int) -> float:
+        """Matmul flops of one of `steps` loop trips, in the loop step_bytes takes as the step loop."""
+        step = self.step_bytes(steps)
+        if step.loop is None:
+            return self.computation_flops(self.entry) / steps
+        w = step.loop
+        n = trip_count(w)
+        body = self.computation_flops(w.attr("body")) + self.computation_flops(w.attr("condition"))
+        return n * body / steps if n and steps % n == 0 else body
+
     def step_bytes(self, steps: int) -> StepBytes:
         """Bytes of one of `steps` loop trips: the body of the outer while loop that runs the steps.
 
@@ -859,6 +940,7 @@ class TrainerFigures:
     xla_body_once: bool = False  # XLA counts a loop's body once: its figure is no step's (see step_bytes)
     hlo_step_bytes: float = float("nan")  # the same, counted on the optimised HLO (HloBytes.step_bytes)
     hlo_how: str = ""  # which loop the HLO count took as the step
+    hlo_step_flops: float = float("nan")  # matmul flops of one step of a device's seeds, on the optimised HLO
     flops_how: str = ""  # where the matmul count is a lower bound: the while loops of dynamic trip count
     sequential_steps: int = 0  # the rollout's sequential env steps: 2 passes x H
     devices: int = 1  # the seeds are sharded over this many local devices (Experiment(devices=...))
@@ -1019,7 +1101,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
     # The table's count is the jaxpr's matmuls (matmul_flops), the same on every backend. XLA's counts
     # are printed beside it: of the lowered module (empty on a GPU with jax 0.11) and of the compiled
     # program (on a GPU it misses the library and Triton matmuls).
-    flops = xla_bytes = hlo_bytes = nan
+    flops = xla_bytes = hlo_bytes = hlo_flops = nan
     hlo_how = flops_how = ""
     if "train" in compiled:
         G = cfg.grad_steps_per_epoch
@@ -1047,6 +1129,10 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
         step = hlo.step_bytes(G)
         unknown = f"; {hlo.unknown_trips} inner loop(s) of unknown trip count counted once"
         hlo_bytes, hlo_how = step.per_step, step.how + (unknown if hlo.unknown_trips else "")
+        # the matmuls XLA runs: after its passes (CSE merges the duplicated forward passes of the jaxpr)
+        hlo_flops = hlo.step_flops(G)
+        _progress(f"train step GFLOP per seed in the optimised HLO's matmuls: "
+                  f"{hlo_flops * devices / n_seeds / 1e9:.2f} (jaxpr {flops / per:.2f})")
         _progress(f"train step HBM MB (all seeds): XLA's bytes accessed "
                   f"{f'{xla_bytes / 1e6:.3f}' if total > 0 else 'n/a'} "
                   f"({'the phase, loop body once' if once[2] else 'the phase / G'}), HLO count "
@@ -1077,7 +1163,7 @@ def bench_trainer(cfg, env, n_seeds: int, repeats: int, once: tuple[bool, bool, 
         peak_gib=peak_memory_per_device_gib(jax.local_devices()[:devices]),
         epochs=cfg.epochs, grad_steps=cfg.grad_steps_per_epoch,
         xla_step_bytes=xla_bytes, xla_body_once=once[2], hlo_step_bytes=hlo_bytes, hlo_how=hlo_how,
-        flops_how=flops_how,
+        hlo_step_flops=hlo_flops, flops_how=flops_how,
         sequential_steps=sequential, devices=devices, state_bytes=exp.state_bytes(),
     )
     del states
@@ -1159,7 +1245,7 @@ def run_trainer(args) -> int:
 
     header = (
         "| seeds | devices | compile epoch s | compile rollout / train s | init s | epoch s | rollout s | train s "
-        "| train steps/s | GFLOP/step | train TFLOP/s | % of N^3 | % of step shape "
+        "| train steps/s | GFLOP/step: jaxpr / HLO | train TFLOP/s | % of N^3 | % of step shape "
         "| HBM MB/step: XLA / HLO count | HBM GB/s (from) | % of HBM "
         "| rollout ms/seq step | floor ms/step (batch) | rollout / floor "
         "| collected env steps/s of rollout | env steps/s per device | state GiB per device "
@@ -1192,7 +1278,8 @@ def run_trainer(args) -> int:
         row = (
             f"| {f.seeds} | {f.devices} | {f.compile_s:.1f} | {' / '.join(f'{c:.1f}' for c in f.phase_compile_s)} "
             f"| {f.init_s:.1f} | {f.epoch_s:.3f} | {f.rollout_s:.3f} | {f.train_s:.3f} "
-            f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} "
+            f"| {f.steps_per_s:,.0f} | {f.train_flops / f.grad_steps / f.seeds / 1e9:.2f} / "
+            f"{_num(f.hlo_step_flops * f.devices / f.seeds / 1e9, '.2f')} "
             f"| {achieved / 1e12:.2f} | {100 * achieved / big:.1f} | {100 * achieved / step_ceiling:.1f} "
             f"| {_num(f.xla_step_bytes / 1e6, '.2f')} / {_num(f.hlo_step_bytes / 1e6, '.2f')} "
             f"| {f'{gbs:,.1f} ({source})' if np.isfinite(gbs) else 'n/a'} "
@@ -1231,7 +1318,10 @@ def run_trainer(args) -> int:
         "gradient steps of one seed per second (each step updates every vmapped seed); GFLOP/step: per seed, "
         "the matmuls of the train phase's jaxpr after "
         "dead-code elimination (2 x M x K x N each; the same on every backend; XLA's own counts are printed "
-        "beside the run); projected run: init + compile + epochs x "
+        "beside the run), and of the step loop's body in the optimised HLO (every dot, inside fusions too, "
+        "and every cuBLAS GEMM: the matmuls XLA runs after its passes, whose CSE merges the jaxpr's "
+        "duplicated forward passes; `HloBytes.step_flops`); train TFLOP/s: the jaxpr's count over train s; "
+        "projected run: init + compile + epochs x "
         "epoch s; runs/h: seeds x 3600 / (epochs x epoch s), whole runs an hour at the timed epoch's pace, and "
         "in brackets that over the devices; state GiB per device: the stacked TrainState's bytes over the "
         "devices (each holds seeds / devices runs); peak GiB per device: the largest device peak_bytes_in_use "

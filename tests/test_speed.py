@@ -400,6 +400,61 @@ def test_hlo_bytes_of_a_scanned_matmul():
     assert step.per_step < matmul + 4 * 5 * 64 * 32  # the stacked xs is not read whole
 
 
+def test_hlo_flops_of_a_hand_written_module():
+    """The loop's cuBLAS GEMM ([16, 8] x [8, 4], no dimension numbers given: the standard contraction) counts
+    2 x M x K x N a trip; the whole program runs the loop 10 times; nothing else is a matmul."""
+    h = speed.HloBytes(HAND_HLO)
+    gemm = 2 * 16 * 8 * 4
+    assert h.step_flops(10) == gemm and h.step_flops(20) == gemm / 2
+    assert h.computation_flops("main") == 10 * gemm
+
+
+def test_hlo_flops_reads_a_library_gemms_dimension_numbers():
+    """A batched cuBLAS GEMM with its dimension numbers in the backend_config (as XLA's GPU compiler prints
+    them), its rhs contracted on dimension 2: batch 5 x M 64 x K 32 x N 16."""
+    text = (
+        "HloModule g\n\n"
+        "ENTRY %main (a: bf16[5,64,32], b: bf16[5,16,32]) -> bf16[5,64,16] {\n"
+        "  %a = bf16[5,64,32]{2,1,0} parameter(0)\n"
+        "  %b = bf16[5,16,32]{2,1,0} parameter(1)\n"
+        '  %g = (bf16[5,64,16]{2,1,0}, s8[4194304]{0}) custom-call(bf16[5,64,32]{2,1,0} %a, bf16[5,16,32]{2,1,0} %b), '
+        'custom_call_target="__cublas$gemm", backend_config={"operation_queue_id":"0","gemm_backend_config":'
+        '{"alpha_real":1,"beta":0,"dot_dimension_numbers":{"lhs_contracting_dimensions":["2"],'
+        '"rhs_contracting_dimensions":["2"],"lhs_batch_dimensions":["0"],"rhs_batch_dimensions":["0"]}}}\n'
+        "  ROOT %y = bf16[5,64,16]{2,1,0} get-tuple-element(%g), index=0\n"
+        "}\n"
+    )
+    h = speed.HloBytes(text)
+    assert h.computation_flops("main") == 2 * 5 * 64 * 32 * 16
+
+
+def test_hlo_flops_count_what_xla_runs_after_cse():
+    """A scan of 5 matmuls, one vmapped (batched) matmul, and a product computed twice: the optimised HLO counts
+    the scan's matmul 5 times, the batch once per member, and the duplicate once (XLA's CSE merges it), where
+    the jaxpr counts it twice."""
+    import jax
+
+    w, xs = jnp.ones((32, 16)), jnp.ones((5, 64, 32))
+    scanned = jax.jit(lambda xs, w: jax.lax.scan(lambda c, x: (c, x @ w), jnp.zeros(()), xs)[1])
+    h = speed.HloBytes(scanned.lower(xs, w).compile().as_text())
+    assert h.step_flops(5) == 2 * 64 * 32 * 16
+    assert h.computation_flops(h.entry) == 5 * 2 * 64 * 32 * 16
+
+    a, b = jnp.ones((3, 8, 4)), jnp.ones((3, 4, 5))
+    batched = jax.jit(jax.vmap(lambda a, b: a @ b))
+    hb = speed.HloBytes(batched.lower(a, b).compile().as_text())
+    assert hb.computation_flops(hb.entry) == 2 * 3 * 8 * 4 * 5
+
+    def twice(x, y):
+        return jnp.tanh(x @ y) + jnp.sin(x @ y)
+
+    x, y = jnp.arange(64.0).reshape(8, 8), jnp.arange(64.0).reshape(8, 8) / 7
+    one = 2 * 8 * 8 * 8
+    assert speed.matmul_flops(twice, x, y) == 2 * one
+    ht = speed.HloBytes(jax.jit(twice).lower(x, y).compile().as_text())
+    assert ht.computation_flops(ht.entry) == one
+
+
 def test_matmul_ceiling_takes_the_compute_dtype():
     assert speed.matmul_ceiling((1, 64, 32, 32), "highest", "bfloat16", repeats=1) > 0
 
