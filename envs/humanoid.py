@@ -23,9 +23,8 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 from flax import struct
-from mujoco import mjx
 
-from envs.mjx_base import MjxEnv, SolverOptions, data_field, replace_data_field
+from envs.mjx_base import MjxEnv, SolverOptions, data_field, mjx_rne_postconstraint, replace_data_field
 
 
 @struct.dataclass
@@ -59,7 +58,7 @@ class HumanoidDir(MjxEnv):
     def _post_step(self, model, data):
         # keep only cfrc_ext: the pass's cacc and cfrc_int (a sweep over the body tree) go unused,
         # and XLA drops their computation
-        cfrc_ext = data_field(mjx.rne_postconstraint(model, data), "cfrc_ext")
+        cfrc_ext = data_field(mjx_rne_postconstraint(model, data), "cfrc_ext")
         return replace_data_field(data, "cfrc_ext", cfrc_ext)
 
     def _obs(self, data, task):

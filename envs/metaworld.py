@@ -37,7 +37,7 @@ from flax import struct
 from mujoco import mjx
 
 from envs.base import EnvState
-from envs.mjx_base import XML_SOLVER, MjxEnv, SolverOptions, _like
+from envs.mjx_base import XML_SOLVER, MjxEnv, SolverOptions, _like, mjx_forward, mjx_kinematics
 
 ASSETS = os.path.join(os.path.dirname(__file__), "assets", "metaworld")
 
@@ -324,7 +324,7 @@ class SawyerReach(MjxEnv):
     def reset(self, key, task):
         del key  # Meta-World's reset is deterministic given the task
         model = self.task_model(task)
-        data = mjx.forward(model, self.reset_state(task))
+        data = mjx_forward(model, self.reset_state(task))
         curr = self.current_obs(data)
         zero = jnp.zeros((), data.qpos.dtype)
         return EnvState(obs=jnp.concatenate([curr, curr, jnp.zeros(3, curr.dtype)]), reward=zero,
@@ -340,7 +340,7 @@ class SawyerReach(MjxEnv):
             jnp.asarray(MOCAP_QUAT, lo.dtype), data0.mocap_quat.shape))
         data = self.physics_step(model, data0, self.ctrl(a).astype(lo.dtype))
         # mj_step leaves the positions of the step's start; Meta-World reads them after an mj_forward
-        now = mjx.kinematics(model, data)
+        now = mjx_kinematics(model, data)
         curr = self.current_obs(now)
         dense, success = self.reward_and_success(now, task)
         new = EnvState(

@@ -25,6 +25,16 @@ from mujoco import mjx
 
 from envs.base import EnvState, MetaEnv
 
+# mjx.step and mjx.forward as jitted functions. Inside the trainer's programs each call is then a nested jit:
+# JAX traces it once per argument signature and caches its batching, where a plain call is traced again, and
+# batched again each time a scan's batching rule re-batches the episode body (until the carry's batching
+# settles). XLA inlines the nested calls, so the compiled program computes the same; lowering the cheetah-vel
+# epoch takes about 40% less time (BENCHMARKS.md section 5.2).
+mjx_step = jax.jit(mjx.step)
+mjx_forward = jax.jit(mjx.forward)
+mjx_kinematics = jax.jit(mjx.kinematics)
+mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
+
 
 def asset_path(xml: str) -> str:
     """The MJCF file `xml` that ships with brax (SPEC section 5)."""
@@ -198,7 +208,7 @@ class MjxEnv(MetaEnv):
         model = self.task_model(task)
         dtype = self._data0.qpos.dtype
         data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
-        data = self._post_step(model, mjx.forward(model, data))
+        data = self._post_step(model, mjx_forward(model, data))
         zero = jnp.zeros((), self._data0.qpos.dtype)
         return EnvState(
             obs=self._obs(data, task),
@@ -214,7 +224,7 @@ class MjxEnv(MetaEnv):
     def physics_step(self, model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         """`n_frames` raw mjx.step calls at a fixed ctrl (the throughput floor)."""
         data = data.replace(ctrl=ctrl)
-        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx.step(model, d), data)
+        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx_step(model, d), data)
 
     def step(self, state, action, task):
         model = self.task_model(task)

@@ -341,6 +341,46 @@ def test_banks_stack_across_seeds_and_index_in_jit():
     np.testing.assert_array_equal(one.model["body_mass"], banks[1].model["body_mass"][2])
 
 
+def test_nested_jit_mjx_step_computes_what_mjx_step_does(monkeypatch):
+    """The envs call mjx.step and mjx.forward as nested jits (envs/mjx_base.py: traced once, their batching
+    cached, which shortens the trainer's lowering); compiled, a vmapped reset and 3 control steps give the raw
+    calls' results bit for bit, and the nested program's jaxpr holds the calls as jit equations."""
+    import envs.mjx_base as mjx_base
+    from mujoco import mjx
+
+    env = make_env("cheetah-vel")
+    task = take_task(env.task_banks(jax.random.PRNGKey(0), 2, 1)[0], 0)
+    keys = jax.random.split(jax.random.PRNGKey(1), 2)
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (3, 2, env.action_size), minval=-1.0, maxval=1.0)
+
+    def run(keys, actions):
+        def one(key, acts):
+            state = env.reset(key, task)
+            state, _ = jax.lax.scan(lambda s, a: (env.step(s, a, task), None), state, acts)
+            return state.obs, state.reward, state.physics.qpos, state.physics.qacc_warmstart
+
+        return jax.vmap(one, in_axes=(0, 1))(keys, actions)
+
+    eqns = jax.make_jaxpr(run)(keys, actions).jaxpr.eqns
+    names = set()
+
+    def walk(eqs):
+        for e in eqs:
+            if e.primitive.name in ("pjit", "jit"):
+                names.add(e.params["name"])
+            for sub in jax.extend.core.jaxprs_in_params(e.params):
+                walk(sub.eqns)
+
+    walk(eqns)
+    assert {"step", "forward"} <= names
+    nested = jax.jit(run)(keys, actions)
+    monkeypatch.setattr(mjx_base, "mjx_step", mjx.step)
+    monkeypatch.setattr(mjx_base, "mjx_forward", mjx.forward)
+    raw = jax.jit(run)(keys, actions)
+    for a, b in zip(nested, raw):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.parametrize("name", ["cheetah-vel", "ant-dir", "humanoid-dir", "hopper-rand-params"])
 def test_reset_noise(name):
     env = make_env(name)
