@@ -724,30 +724,45 @@ class HloBytes:
         return total
 
     # -- computations
-    def computation_bytes(self, comp: str) -> float:
-        """Bytes of one execution of a computation, its called computations included."""
-        if comp not in self._memo:
+    def _cost(self, comp: str, kind: str) -> float:
+        """One execution of a computation in `kind` ("bytes" or "flops"): its instructions' own figure
+        (instruction_bytes or instruction_flops) plus the computations they run (_called)."""
+        key = f"{kind}:{comp}"
+        if key not in self._memo:
+            own = self.instruction_bytes if kind == "bytes" else self.instruction_flops
             shapes = {i.name: i.shape for i in self.comps[comp]}
-            self._memo[comp] = sum(self.instruction_bytes(i, shapes) + self.called_bytes(i)
-                                   for i in self.comps[comp])
-        return self._memo[comp]
+            self._memo[key] = sum(own(i, shapes) + self._called(i, kind) for i in self.comps[comp])
+        return self._memo[key]
 
-    def called_bytes(self, inst: HloInstruction) -> float:
-        """Bytes of the computations an instruction runs (fusions' are on chip: none)."""
+    def _called(self, inst: HloInstruction, kind: str) -> float:
+        """The computations an instruction runs, in `kind`, as they run: a while loop's body and condition
+        times its known trip count (once where unknown, counted in unknown_trips), a conditional's largest
+        branch, a call's (a GPU command buffer's) or an async computation's once; a fusion's computation is
+        on chip (no bytes) but its matmuls count (flops)."""
         op = inst.opcode
+        if op == "fusion":
+            calls = inst.attr("calls")
+            return self._cost(calls, kind) if kind == "flops" and calls in self.comps else 0.0
         if op == "while":
             trips = trip_count(inst)
             if trips is None:
                 self._unknown.add(inst.name)
-            return (trips or 1) * (self.computation_bytes(inst.attr("body")) +
-                                   self.computation_bytes(inst.attr("condition")))
+            return (trips or 1) * (self._cost(inst.attr("body"), kind) + self._cost(inst.attr("condition"), kind))
         if op == "conditional":
             branches = inst.called("branch_computations") or [
                 c for c in (inst.attr("true_computation"), inst.attr("false_computation")) if c]
-            return max((self.computation_bytes(b) for b in branches), default=0.0)
+            return max((self._cost(b, kind) for b in branches), default=0.0)
         if op == "call" or (op.endswith("-start") and inst.attr("calls")):
-            return self.computation_bytes(inst.attr("to_apply") or inst.attr("calls"))
+            return self._cost(inst.attr("to_apply") or inst.attr("calls"), kind)
         return 0.0
+
+    def computation_bytes(self, comp: str) -> float:
+        """Bytes of one execution of a computation, its called computations included."""
+        return self._cost(comp, "bytes")
+
+    def called_bytes(self, inst: HloInstruction) -> float:
+        """Bytes of the computations an instruction runs (fusions' are on chip: none)."""
+        return self._called(inst, "bytes")
 
     def breakdown(self, comp: str) -> list[tuple[str, str, float]]:
         """(name, opcode, bytes with its called computations) of each instruction of a computation."""
@@ -794,29 +809,8 @@ class HloBytes:
         return 2.0 * float(np.prod(lhs)) * float(np.prod(free))
 
     def computation_flops(self, comp: str) -> float:
-        """Matmul flops of one execution of a computation: its instructions, fusions' computations (once a
-        fusion), while loops times their known trip counts (once where unknown), the largest branch."""
-        key = "flops:" + comp
-        if key not in self._memo:
-            shapes = {i.name: i.shape for i in self.comps[comp]}
-            total = 0.0
-            for i in self.comps[comp]:
-                total += self.instruction_flops(i, shapes)
-                op = i.opcode
-                if op == "fusion" and i.attr("calls") in self.comps:
-                    total += self.computation_flops(i.attr("calls"))
-                elif op == "while":
-                    trips = trip_count(i) or 1
-                    total += trips * (self.computation_flops(i.attr("body")) +
-                                      self.computation_flops(i.attr("condition")))
-                elif op == "conditional":
-                    branches = i.called("branch_computations") or [
-                        c for c in (i.attr("true_computation"), i.attr("false_computation")) if c]
-                    total += max((self.computation_flops(b) for b in branches), default=0.0)
-                elif op == "call" or (op.endswith("-start") and i.attr("calls")):
-                    total += self.computation_flops(i.attr("to_apply") or i.attr("calls"))
-            self._memo[key] = total
-        return self._memo[key]
+        """Matmul flops of one execution of a computation, its called computations (fusions' too) included."""
+        return self._cost(comp, "flops")
 
     def step_flops(self, steps: int) -> float:
         """Matmul flops of one of `steps` loop trips, in the loop step_bytes takes as the step loop."""
