@@ -60,14 +60,13 @@ case "$cmd" in
   *) echo "usage: gpu_detached.sh start ARGS... | wait | stop" >&2; exit 2 ;;
 esac
 
-t0=$(date +%s); next=$PRINT
+t0=$(date +%s); next=$PRINT; shown=-1  # shown: when the last row was printed
+report() { shown=$(( $(date +%s) - t0 )); echo "[$shown s] $(last_row)"; }
 while alive && [ $(( $(date +%s) - t0 )) -lt "$WAIT" ]; do
   sleep 5
-  if alive && [ $(( $(date +%s) - t0 )) -ge "$next" ]; then
-    echo "[$(( $(date +%s) - t0 )) s] $(last_row)"; next=$(( next + PRINT ))
-  fi
+  if alive && [ $(( $(date +%s) - t0 )) -ge "$next" ]; then report; next=$(( next + PRINT )); fi
 done
-[ $(( $(date +%s) - t0 )) -lt "$next" ] && [ "$next" -gt "$PRINT" ] && alive || echo "[$(( $(date +%s) - t0 )) s] $(last_row)"
+[ "$shown" -eq $(( $(date +%s) - t0 )) ] || report
 if alive; then echo "still running (pid $(cat "$PIDFILE"))"; exit 3; fi
 rc=$(cat "$RCFILE" 2>/dev/null || echo "unknown")
 echo "process ended: rc $rc"; grep -v -i -e warn "$LOG" | tail -5
