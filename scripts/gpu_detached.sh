@@ -11,8 +11,8 @@
 # start ARGS: `python -u -m experiments.train ARGS --out $RUNS/$RUN_NAME --overwrite --compile-cache
 # $RUNS/xla-cache --quiet` in a new session (stdout and stderr to $RUNS/$RUN_NAME.log), then as `wait`.
 # wait: until the process ends or WAIT seconds (540) have passed, printing its last metrics row every PRINT
-# seconds (60); when it has ended, its exit status, and the run's metrics.jsonl, summary.json, config.json and
-# plots go to $OUT. Exit status: the process's once it has ended (0: the run finished), 3 while it still runs.
+# seconds (60); the run's metrics.jsonl, config.json, progress.log and log go to $OUT each call, and once it has
+# ended its exit status, summary.json and plots too. Exit status: the process's once it has ended (0: the run finished), 3 while it still runs.
 # stop: SIGTERM to the process (it checkpoints after the epoch in flight; `experiments.train --resume` goes on),
 # then as `wait`.
 set -u
@@ -67,10 +67,12 @@ while alive && [ $(( $(date +%s) - t0 )) -lt "$WAIT" ]; do
   if alive && [ $(( $(date +%s) - t0 )) -ge "$next" ]; then report; next=$(( next + PRINT )); fi
 done
 [ "$shown" -eq $(( $(date +%s) - t0 )) ] || report
+# the rows and the log so far come back with every call, so a machine lost mid-run still leaves the epochs run
+cp "$RUN"/metrics.jsonl "$RUN"/config.json "$RUN"/progress.log "$OUT"/ 2>/dev/null
+cp "$LOG" "$OUT"/ 2>/dev/null
 if alive; then echo "still running (pid $(cat "$PIDFILE"))"; exit 3; fi
 rc=$(cat "$RCFILE" 2>/dev/null || echo "unknown")
 echo "process ended: rc $rc"; grep -v -i -e warn "$LOG" | tail -5
-cp "$RUN"/metrics.jsonl "$RUN"/summary.json "$RUN"/config.json "$RUN"/progress.log "$OUT"/ 2>/dev/null
+cp "$RUN"/summary.json "$OUT"/ 2>/dev/null
 cp "$RUN"/*.png "$OUT"/ 2>/dev/null
-cp "$LOG" "$OUT"/ 2>/dev/null
 [ "$rc" = 0 ]
