@@ -12,7 +12,8 @@
 # $RUNS/xla-cache --quiet` in a new session (stdout and stderr to $RUNS/$RUN_NAME.log), then as `wait`.
 # wait: until the process ends or WAIT seconds (540) have passed, printing its last metrics row every PRINT
 # seconds (60); the run's metrics.jsonl, config.json, progress.log and log go to $OUT each call, and once it has
-# ended its exit status, summary.json and plots too. Exit status: the process's once it has ended (0: the run finished), 3 while it still runs.
+# ended its exit status, summary.json and plots too. Exit status: the process's once it has ended (0: the run
+# finished), 3 while it still runs.
 # stop: SIGTERM to the process (it checkpoints after the epoch in flight; `experiments.train --resume` goes on),
 # then as `wait`.
 set -u
