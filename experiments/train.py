@@ -70,6 +70,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--print-config", dest="print_config", action="store_true",
                    help="print the resolved config, seeds and sweep of the given flags and exit")
     p.add_argument("--quiet", action="store_true", help="no progress bar and no results table")
+    p.add_argument("--compile-after-init", dest="compile_after_init", action="store_true",
+                   help="compile the epoch after init, not alongside it in a second thread (to time each alone)")
     p.add_argument("--compile-cache", dest="compile_cache", metavar="DIR", default=None,
                    help="JAX's persistent compilation cache, so that a rerun or a resume of the same program "
                         f"skips compiling; default $JAX_COMPILATION_CACHE_DIR, else {DEFAULT_CACHE}")
@@ -470,18 +472,30 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         print(f"resumed {out} from epoch {start} of {cfg.epochs} ({ckpt.path(start)})", file=sys.stderr)
         note(f"resumed from epoch {start} of {cfg.epochs}", echo=False)  # the line above is its stderr note
     else:
+        start, wall_before, rows_all, purge_step = 0, 0.0, [], None
+    alongside = args.resume is None and not args.compile_after_init and start < cfg.epochs
+    if alongside:
         note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
-             "collection")
-        states, start, wall_before, rows_all, purge_step = exp.init_state(), 0, 0.0, [], None
-    jax.block_until_ready(states)
-    init_s = time.perf_counter() - t_start
+             "collection, with the epoch compiling alongside (read back from the compilation cache when this "
+             "program ran before)")
+        states, init_s = exp.init_state_compiling()
+        note(f"init took {init_s:.1f} s")
+    else:
+        if args.resume is None:
+            note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
+                 "collection")
+            states = exp.init_state()
+        jax.block_until_ready(states)
+        init_s = time.perf_counter() - t_start
     compile_s = 0.0
     if start < cfg.epochs:
-        note(f"init took {init_s:.1f} s; compiling the epoch (read back from the compilation cache when this "
-             "program ran before)")
+        if not alongside:
+            note(f"init took {init_s:.1f} s; compiling the epoch (read back from the compilation cache when this "
+                 "program ran before)")
         compile_s = exp.compile(states)
         note(f"compiled in {compile_s:.1f} s (tracing and lowering {exp.lower_s:.1f} s, XLA "
-             f"{compile_s - exp.lower_s:.1f} s)")
+             f"{compile_s - exp.lower_s:.1f} s)" + (f"; init and compile together {exp.startup_s:.1f} s"
+                                                    if alongside else ""))
     log = MetricsLog(out, [k for k, _ in exp.specs[0].swept], purge_step)
     bar = tqdm(total=cfg.epochs, initial=start, desc=f"{cfg.algo}/{cfg.env}", disable=args.quiet,
                bar_format="{desc}: epoch {n_fmt}/{total_fmt} |{bar:20}| [{elapsed}, ETA {remaining}{postfix}]")
@@ -538,6 +552,7 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
     summary = write_summary(exp, out, preset, states, rows_all, dict(
         resumed_from_epoch=start if args.resume is not None else None, epochs_run=len(epoch_times),
         init_s=round(init_s, 2), compile_s=round(compile_s, 2), lower_s=round(exp.lower_s, 2),
+        startup_s=round(exp.startup_s if alongside else init_s + compile_s, 2),
         epoch_s=round(float(np.mean(epoch_times[1:] or epoch_times)), 3) if epoch_times else None,
         train_loop_s=round(time.perf_counter() - t_loop, 2),
         wall_s=round(wall_before + time.perf_counter() - t_start, 2)))

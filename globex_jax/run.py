@@ -230,7 +230,7 @@ class Experiment:
         self.hyper = self._put(_stack([self.algorithm.hyper.from_config(cfg, dict(s.swept)) for s in specs]))
         self.trace_count = 0
         self._compiled: Callable | None = None
-        self.compile_s = self.lower_s = 0.0
+        self.compile_s = self.lower_s = self.startup_s = 0.0
         batched_epoch = self.over_runs(self.trainer.epoch, (0, 0, None))
 
         def epoch(states, hypers, epoch_idx):
@@ -290,6 +290,29 @@ class Experiment:
 
     def init_state(self) -> TrainState:
         return self._init(*self._init_args())
+
+    def init_state_compiling(self) -> tuple[TrainState, float]:
+        """init_state, with the epoch compiled alongside it; returns (states, init seconds).
+
+        Init is traced first (its output shapes are what the epoch is lowered against); then a second thread
+        compiles the epoch while this one lowers, compiles and runs init. XLA's compiles release the GIL, so
+        the epoch's compile overlaps init's own and init's run on the device; only the two Python tracings
+        take turns. The programs are the ones `init_state` and `compile` build, so the results are too. The
+        init seconds end when the states are ready; `compile_s` and `lower_s` are the epoch's, timed in its
+        thread, and `startup_s` the wall time until both are done."""
+        import concurrent.futures
+
+        t0 = time.perf_counter()
+        args = self._init_args()
+        traced = self._init.trace(*args)
+        with concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="compile-epoch") as pool:
+            compiling = pool.submit(self.compile, traced.out_info)
+            # (should init fail, leaving the block waits for the compile, then raises init's error)
+            states = jax.block_until_ready(traced.lower().compile()(*args))
+            init_s = time.perf_counter() - t0
+            compiling.result()  # raises the compile's own error, if any
+        self.startup_s = time.perf_counter() - t0
+        return states, init_s
 
     def abstract_state(self) -> TrainState:
         """init_state's shapes, dtypes and placement, traced but not run: the target a checkpoint restores into."""

@@ -47,6 +47,28 @@ def test_same_seed_is_deterministic_and_vmapped_seeds_match_solo(cfg_env):
                 assert row[k] == v, k
 
 
+def test_epoch_compiled_alongside_init_gives_the_same_states_and_run(cfg_env):
+    """`init_state_compiling` (the CLI's fresh start) builds the programs `init_state` and `compile` build."""
+    cfg, env = cfg_env
+    exp, ref = (Experiment(cfg, make_specs([0, 1], {}), env) for _ in range(2))
+    states, init_s = exp.init_state_compiling()
+    assert exp._compiled is not None and exp.trace_count == 1
+    assert 0 < init_s <= exp.startup_s and 0 < exp.lower_s < exp.compile_s <= exp.startup_s
+    ref_states = ref.init_state()
+    for a, b in zip(jax.tree.leaves(states), jax.tree.leaves(ref_states), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    rows = []
+    for e in range(2):
+        states, m = exp.epoch(states, e)
+        rows.extend(exp.rows(m, e, wall_s=0.0))
+    assert exp.trace_count == 1  # the epoch compiled in the second thread is the one that ran
+    ref_rows = []
+    for e in range(2):
+        ref_states, m = ref.epoch(ref_states, e)
+        ref_rows.extend(ref.rows(m, e, wall_s=0.0))
+    assert rows == ref_rows
+
+
 def test_jitted_epoch_rejects_implicit_transfers(cfg_env):
     cfg, env = cfg_env
     exp = Experiment(cfg, make_specs([0], {}), env)
