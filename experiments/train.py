@@ -473,25 +473,22 @@ def run_epochs(args, exp, out: str, preset: str, ckpt, record: dict, stop_after:
         note(f"resumed from epoch {start} of {cfg.epochs}", echo=False)  # the line above is its stderr note
     else:
         start, wall_before, rows_all, purge_step = 0, 0.0, [], None
-    alongside = args.resume is None and not args.compile_after_init and start < cfg.epochs
-    if alongside:
+    # A fresh run compiles the epoch alongside init (Experiment.init_state_compiling) unless told not to.
+    alongside = args.resume is None and not args.compile_after_init
+    cached = "read back from the compilation cache when this program ran before"
+    if args.resume is None:
         note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
-             "collection, with the epoch compiling alongside (read back from the compilation cache when this "
-             "program ran before)")
-        states, init_s = exp.init_state_compiling()
-        note(f"init took {init_s:.1f} s")
-    else:
-        if args.resume is None:
-            note(f"init: {len(exp.specs)} run(s) of {cfg.algo} on {cfg.env}: networks, buffers and the initial "
-                 "collection")
+             "collection" + (f", with the epoch compiling alongside ({cached})" if alongside else ""))
+        if alongside:
+            states, init_s = exp.init_state_compiling()
+        else:
             states = exp.init_state()
+    if not alongside:
         jax.block_until_ready(states)
         init_s = time.perf_counter() - t_start
     compile_s = 0.0
     if start < cfg.epochs:
-        if not alongside:
-            note(f"init took {init_s:.1f} s; compiling the epoch (read back from the compilation cache when this "
-                 "program ran before)")
+        note(f"init took {init_s:.1f} s" + ("" if alongside else f"; compiling the epoch ({cached})"))
         compile_s = exp.compile(states)
         note(f"compiled in {compile_s:.1f} s (tracing and lowering {exp.lower_s:.1f} s, XLA "
              f"{compile_s - exp.lower_s:.1f} s)" + (f"; init and compile together {exp.startup_s:.1f} s"

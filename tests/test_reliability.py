@@ -120,6 +120,24 @@ def test_straight_run_checkpoints_and_prunes(straight):
     assert summary["resumed_from_epoch"] is None and summary["epochs_run"] == EPOCHS
 
 
+def test_compile_after_init_gives_the_same_run(straight, tmp_path):
+    """The straight run compiled its epoch alongside init; the old order builds the same programs."""
+    out = tmp_path / "run"
+    assert main([*RUN, "--out", str(out), "--compile-after-init"]) == 0
+    assert_same_run(out, straight)
+    log = {str(d): [line.split(" ", 1)[1] for line in (d / "progress.log").read_text().splitlines()]
+           for d in (out, straight)}
+    assert log[str(out)][1].endswith("; compiling the epoch (read back from the compilation cache when this "
+                                     "program ran before)")
+    assert log[str(straight)][0].endswith(", with the epoch compiling alongside (read back from the compilation "
+                                          "cache when this program ran before)")
+    assert re.fullmatch(r"init took \d+\.\d s", log[str(straight)][1])
+    assert re.search(r"; init and compile together \d+\.\d s$", log[str(straight)][2])
+    summaries = [json.load(open(d / "summary.json")) for d in (out, straight)]
+    for s in summaries:
+        assert s["startup_s"] >= s["compile_s"] > 0 and s["startup_s"] >= s["init_s"] > 0
+
+
 def test_stop_then_resume_equals_the_uninterrupted_run(straight, tmp_path, capsys):
     out = tmp_path / "run"
     assert main([*RUN, "--out", str(out), "--stop-after", "3"]) == 0
