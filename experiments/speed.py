@@ -1671,6 +1671,90 @@ def run_kernels(args) -> int:
     return 0
 
 
+def run_checkpoint(args) -> int:
+    """What a checkpoint costs a run, on a real TrainState: how long save() holds up the run (the staging) for
+    each --staging, the next epoch's time after it against an epoch without a save, and the background write
+    (the copy to host memory that is left, the digest and orbax's write)."""
+    import shutil
+
+    from globex_jax.checkpoint import STAGINGS, Checkpoints
+    from globex_jax.run import Experiment, make_specs
+
+    stagings = [x for x in args.staging.split(",") if x]
+    if not stagings or any(x not in STAGINGS for x in stagings):
+        raise ValueError(f"--staging: a comma-separated list of {', '.join(STAGINGS)}; got {args.staging!r}")
+    seeds = parse_counts(args.seeds)
+    if len(seeds) != 1:
+        raise ValueError(f"--seeds: one seed count, got {args.seeds!r}")
+    if args.saves < 1 or args.repeats < 1:
+        raise ValueError("--saves and --repeats: positive integers")
+    if os.path.exists(args.dir):
+        raise ValueError(f"--dir: {args.dir} exists; name a new directory (it is removed afterwards)")
+    env, cfg = config_from(args)
+    exp = Experiment(cfg, make_specs(list(range(seeds[0])), {}), env)
+    state_gib = exp.check_memory() / 2**30
+    t0 = time.perf_counter()
+    states = jax.block_until_ready(exp.init_state())
+    init_s = time.perf_counter() - t0
+    epoch_idx = 0
+    plain = compile_s = None
+    if args.epoch:
+        compile_s = exp.compile(states)
+        times = []
+        for _ in range(args.repeats):
+            t0 = time.perf_counter()
+            states, _ = exp.epoch(states, epoch_idx)
+            times.append(time.perf_counter() - t0)
+            epoch_idx += 1
+        plain = min(times)
+    header = ["| staging (used) | save | save returns s | next epoch s | epoch without a save s | extra s | "
+              "background write s | left after the epoch s |", "|---|---|---|---|---|---|---|---|"]
+    print("\n".join(header), flush=True)
+    rows = []
+    try:
+        for staging in stagings:
+            ckpt = Checkpoints(os.path.join(args.dir, staging), 1, staging)
+            try:
+                for i in range(args.saves):
+                    t0 = time.perf_counter()
+                    ckpt.save(epoch_idx, states, dict(config={}, runs=[], wall_s=0.0))
+                    t_save = time.perf_counter() - t0
+                    t_epoch = None
+                    if args.epoch:
+                        states, _ = exp.epoch(states, epoch_idx)
+                        t_epoch = time.perf_counter() - t0 - t_save
+                    epoch_idx += 1
+                    t1 = time.perf_counter()
+                    ckpt.wait()
+                    t_wait = time.perf_counter() - t1
+                    extra = None if t_epoch is None else t_save + t_epoch - plain
+                    rows.append(f"| {staging} ({ckpt.last_staging}) | {i + 1} | {t_save:.3f} | {_num(t_epoch, '.3f')}"
+                                f" | {_num(plain, '.3f')} | {_num(extra, '.3f')} | {ckpt.last_write_s:.3f} | "
+                                f"{t_wait:.3f} |")
+                    print(rows[-1], flush=True)
+            finally:
+                ckpt.close()
+    finally:
+        shutil.rmtree(args.dir, ignore_errors=True)
+    command = "python -m experiments.speed " + " ".join(args.argv)
+    lines = [
+        f"- versions: {versions()}",
+        f"- command: `{command}`; git commit: {git_commit()}",
+        f"- {env.name}, {cfg.algo}, preset {args.preset}{' ' + ' '.join(args.sets) if args.sets else ''}; "
+        f"{seeds[0]} seed(s) vmapped; TrainState {state_gib:.2f} GiB (all seeds); init {init_s:.1f} s"
+        + (f"; the epoch compiled in {compile_s:.1f} s" if compile_s is not None else ""),
+        "- save returns: the time save() holds up the run (staging: `host` copies the state to host memory, "
+        "`device` queues a copy on the device); next epoch: the epoch that follows, from save()'s return to its "
+        f"metrics; epoch without a save: the best of {args.repeats} epochs before the saves; extra: save + next "
+        "epoch - epoch without a save, what the checkpoint costs the run; background write: the save's time on "
+        "its thread (the copy to host memory left, the digest, orbax's write); left after the epoch: what the "
+        f"run waits for at its next save or at the end; checkpoints written under {args.dir} (removed after)",
+    ]
+    title = f"checkpoint: {datetime.date.today().isoformat()}, {machine()}"
+    _report(title, lines, header + rows, args.out)
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m experiments.speed", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -1732,6 +1816,20 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", default="", metavar="FILE",
                    help="markdown file to append the tables to (default: print only)")
     p.set_defaults(func=run_profile)
+
+    p = sub.add_parser("checkpoint", help="what a checkpoint costs a run: save(), the next epoch, the write")
+    run_flags(p, "number of vmapped seeds")
+    p.add_argument("--staging", default="host,device", help="comma-separated stagings to time (host, device, "
+                   "auto; default host,device)")
+    p.add_argument("--saves", type=int, default=2, help="saves timed per staging (default 2)")
+    p.add_argument("--repeats", type=int, default=2, help="epochs without a save, best kept (default 2)")
+    p.add_argument("--no-epoch", dest="epoch", action="store_false",
+                   help="time the saves alone: no epoch compiled or run")
+    p.add_argument("--dir", default="runs/speed-checkpoints", help="where the checkpoints are written (a new "
+                   "directory, removed afterwards)")
+    p.add_argument("--out", default="", metavar="FILE",
+                   help="markdown file to append the table to (default: print only)")
+    p.set_defaults(func=run_checkpoint)
 
     p = sub.add_parser("kernels", help="the critic's MLP alone: flax's layers against the fused kernels")
     p.add_argument("--seeds", type=int, default=5, help="seeds vmapped (default 5)")

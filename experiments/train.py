@@ -72,6 +72,12 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--quiet", action="store_true", help="no progress bar and no results table")
     p.add_argument("--compile-after-init", dest="compile_after_init", action="store_true",
                    help="compile the epoch after init, not alongside it in a second thread (to time each alone)")
+    p.add_argument("--checkpoint-staging", dest="checkpoint_staging", choices=("host", "device", "auto"),
+                   default="host",
+                   help="how a checkpoint leaves the device before the next epoch runs: host (copied to host "
+                        "memory first; the default), device (copied on the device, moved to host memory while "
+                        "the next epoch runs; needs the state's size in free device memory) or auto (device "
+                        "where it fits, else host). The same checkpoints and results either way")
     p.add_argument("--compile-cache", dest="compile_cache", metavar="DIR", default=None,
                    help="JAX's persistent compilation cache, so that a rerun or a resume of the same program "
                         f"skips compiling; default $JAX_COMPILATION_CACHE_DIR, else {DEFAULT_CACHE}")
@@ -434,7 +440,7 @@ def train(args, argv) -> int:
             lock.clear_contents()  # --overwrite, or nothing there but a lock
             with open(os.path.join(out, "config.json"), "w") as f:
                 json.dump(run_record(exp, preset, argv), f, indent=2)
-        ckpt = Checkpoints(out, cfg.max_to_keep)
+        ckpt = Checkpoints(out, cfg.max_to_keep, args.checkpoint_staging)
         try:
             return run_epochs(args, exp, out, preset, ckpt, record, stop_after)
         finally:

@@ -11,9 +11,17 @@ saving leaves the previous checkpoint and a temporary directory that is never li
 at the next save). The digest covers what orbax does not check: tensorstore reads a flipped data byte back
 without complaint.
 
-A save copies the state into host memory and returns; the digest and the write then run on one background
-thread while the next epoch runs (on the H100 a synchronous save of the cheetah-vel state took 3.1 s, 6.5% of a
-run). One save is in flight at a time: the next save, and every read, waits for it first.
+A save stages the state and returns; the copy to host memory that is left, the digest and the write then run
+on one background thread while the next epoch runs (on the H100 a synchronous save of the cheetah-vel state took
+3.1 s, 6.5% of a run). One save is in flight at a time: the next save, and every read, waits for it first.
+Staging (`staging`):
+- `host`: the state is copied into host memory before save() returns (on the CPU backend each array's own copy,
+  elsewhere one transfer of every array); the next epoch waits for that copy.
+- `device`: the state is copied on the device (one compiled copy of every array, queued before the next epoch
+  and as fast as device memory), and the background thread moves that copy to host memory and frees it, so the
+  transfer overlaps the next epoch; it needs the state's size in free device memory once more.
+- `auto`: `device` where the backend reports its memory and the copy fits beside the process's peak so far
+  (`choose_staging`), else `host`.
 
 A state sharded over several devices (`--devices`) is saved the same way: the host copy gathers every shard, so
 the checkpoint holds global arrays with no record of the mesh, and a restore places them with the shardings of
@@ -29,7 +37,10 @@ import sys
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable
 
+import time
+
 import jax
+import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
@@ -42,12 +53,55 @@ class CheckpointError(ConfigError):
     """A checkpoint that is missing, unreadable, corrupt or written by another config."""
 
 
+STAGINGS = ("auto", "host", "device")
+
+
 def state_digest(states: Any) -> str:
-    """SHA-256 over every leaf's bytes, in tree order."""
+    """SHA-256 over every leaf's bytes (C order), in tree order."""
     h = hashlib.sha256()
     for leaf in jax.tree.leaves(jax.device_get(states)):
-        h.update(np.ascontiguousarray(leaf).tobytes())
+        # the bytes as a uint8 view, not a tobytes() copy (which cost as much as the hash itself)
+        h.update(np.ascontiguousarray(leaf).reshape(-1).view(np.uint8))
     return h.hexdigest()
+
+
+def choose_staging(staging: str, platform: str, stats: list[dict | None], per_device_bytes: int) -> str:
+    """`host` or `device` for a save of a state taking `per_device_bytes` on each of the devices whose
+    `memory_stats()` are `stats`. `auto` picks `device` off the CPU backend when every device reports its
+    allocator's limit and the copy fits under 90% of it beside the process's peak so far (which includes an
+    epoch's temporary buffers once one has run)."""
+    if staging not in STAGINGS:
+        raise ValueError(f"checkpoint staging: one of {', '.join(STAGINGS)}, got {staging!r}")
+    if staging != "auto":
+        return staging
+    if platform == "cpu" or not stats:
+        return "host"
+    for st in stats:
+        if not st or "bytes_limit" not in st:
+            return "host"
+        peak = max(st.get("peak_bytes_in_use", 0), st.get("bytes_in_use", 0))
+        if peak + per_device_bytes > 0.9 * st["bytes_limit"]:
+            return "host"
+    return "device"
+
+
+def _per_device_bytes(states: Any) -> tuple[str, list, int]:
+    """(platform, devices, the largest bytes any one device holds of `states`)."""
+    held: dict = {}
+    for leaf in jax.tree.leaves(states):
+        if isinstance(leaf, jax.Array):
+            shard = int(np.prod(leaf.sharding.shard_shape(leaf.shape), dtype=np.int64)) * leaf.dtype.itemsize
+            for d in leaf.sharding.device_set:
+                held[d] = held.get(d, 0) + shard
+    if not held:
+        return "cpu", [], 0
+    devices = sorted(held, key=lambda d: d.id)
+    return devices[0].platform, devices, max(held.values())
+
+
+@jax.jit
+def _device_copy(tree):
+    return jax.tree.map(jnp.copy, tree)
 
 
 @contextlib.contextmanager
@@ -101,7 +155,11 @@ def _config_differences(expect: dict, meta: dict) -> list[str]:
 class Checkpoints:
     """Save and restore one run directory's checkpoints; pruned to `max_to_keep`."""
 
-    def __init__(self, run_dir: str, max_to_keep: int):
+    def __init__(self, run_dir: str, max_to_keep: int, staging: str = "host"):
+        choose_staging(staging, "cpu", [], 0)  # a bad name fails here, before any save
+        self.staging = staging
+        self.last_staging: str | None = None  # what the latest save used
+        self.last_write_s: float | None = None  # the latest completed save's background time
         self.dir = os.path.abspath(os.path.join(run_dir, CHECKPOINTS))
         options = ocp.CheckpointManagerOptions(
             max_to_keep=max_to_keep,
@@ -135,18 +193,44 @@ class Checkpoints:
     def save(self, epoch: int, states: Any, info: dict) -> None:
         """Checkpoint `states` after `epoch` (1-based) epochs; `info` needs `config`, `runs` and `wall_s`.
 
-        Returns once `states` is copied to host memory (the caller may then donate or delete its arrays); the
-        checkpoint is complete after the next `wait`, `save`, `epochs`, `meta`, `restore_latest` or `close`.
+        Returns once `states` is staged (copied to host memory, or with `device` staging, a copy on the device
+        queued), so that the caller may then donate or delete its arrays; the checkpoint is complete after the
+        next `wait`, `save`, `epochs`, `meta`, `restore_latest` or `close`.
         """
         self.wait()
-        # Each array's own copy. On the CPU backend np.asarray would be a view of the device buffer, and while a
-        # view lives the next epoch cannot donate that buffer (its values stay as they were, so XLA copies).
-        host = jax.tree.map(lambda x: np.array(x, copy=True), states)
+        platform, devices, per_device = _per_device_bytes(states)
+        staging = choose_staging(self.staging, platform,
+                                 [d.memory_stats() for d in devices] if self.staging == "auto" else [], per_device)
+        self.last_staging = staging
+        if staging == "device":
+            staged = _device_copy(states)  # queued before the next epoch, which may then donate `states`
+            states = None
+
+            def to_host():
+                host = jax.device_get(staged)
+                if platform != "cpu":  # fresh host arrays: the device copy is done with (on the CPU they are
+                    for leaf in jax.tree.leaves(staged):  # views of it, kept alive by this closure)
+                        leaf.delete()
+                return host
+        else:
+            if platform == "cpu":
+                # Each array's own copy: on the CPU backend np.asarray is a view of the device buffer, and while
+                # a view lives the next epoch cannot donate that buffer (its values stay as they were, so XLA
+                # copies).
+                host = jax.tree.map(lambda x: np.array(x, copy=True), states)
+            else:
+                host = jax.device_get(states)  # every transfer started at once; fresh host arrays
+
+            def to_host():
+                return host
 
         def write() -> None:
+            t0 = time.perf_counter()
+            host = to_host()
             meta = dict(info, epoch=epoch, digest=state_digest(host))
             self._mgr.save(epoch, args=ocp.args.Composite(state=ocp.args.StandardSave(host),
                                                           meta=ocp.args.JsonSave(meta)))
+            self.last_write_s = time.perf_counter() - t0
 
         self._pending = self._writer.submit(write)
 

@@ -293,7 +293,8 @@ def test_stored_arrays_unlike_the_config_s_are_refused_not_cast(straight):
         ckpt.close()
 
 
-def test_a_save_keeps_its_own_copy_and_reports_a_failed_write(tmp_path):
+@pytest.mark.parametrize("staging", ["host", "device", "auto"])
+def test_a_save_keeps_its_own_copy_and_reports_a_failed_write(tmp_path, staging):
     """save() returns before the write; deleting the device arrays then (as a donating epoch does) changes
     nothing in the checkpoint, and a write that fails raises at the next wait, not never."""
     import jax.numpy as jnp
@@ -301,9 +302,11 @@ def test_a_save_keeps_its_own_copy_and_reports_a_failed_write(tmp_path):
     states = dict(w=jnp.arange(6.0).reshape(2, 3), n=jnp.array([3, 4], jnp.int32))
     want = jax.device_get(jax.tree.map(jnp.copy, states))
     abstract = jax.tree.map(lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=x.sharding), states)
-    ckpt = Checkpoints(str(tmp_path / "run"), 2)
+    ckpt = Checkpoints(str(tmp_path / "run"), 2, staging)
     try:
         ckpt.save(1, states, dict(config={}, runs=[], wall_s=1.0))
+        # auto stages on the host on the CPU backend
+        assert ckpt.last_staging == ("host" if staging == "auto" else staging)
         for x in jax.tree.leaves(states):
             x.delete()
         got, meta = ckpt.restore_latest(lambda: abstract, dict(config={}, runs=[]))
@@ -315,6 +318,57 @@ def test_a_save_keeps_its_own_copy_and_reports_a_failed_write(tmp_path):
         assert ckpt.epochs() == [1]
     finally:
         ckpt.close()
+
+
+def test_the_digest_is_sha256_of_every_leaf_s_c_order_bytes():
+    """Written without a tobytes() copy, the digest must stay the one older checkpoints saved."""
+    import hashlib
+
+    import jax.numpy as jnp
+    import ml_dtypes
+
+    from globex_jax.checkpoint import state_digest
+
+    leaves = [np.arange(12, dtype=np.float32).reshape(3, 4).T,  # not C-contiguous
+              np.array([True, False, True]), np.arange(5).astype(ml_dtypes.bfloat16), np.int32(7),
+              np.zeros((0, 3), np.float32), jnp.arange(4, dtype=jnp.int32)]
+    want = hashlib.sha256()
+    for leaf in leaves:
+        want.update(np.ascontiguousarray(np.asarray(leaf)).tobytes())
+    assert state_digest(dict(enumerate(leaves))) == want.hexdigest()
+    # and it sees a change of one element
+    other = list(leaves)
+    other[2] = other[2].copy()
+    other[2][4] = 0
+    assert state_digest(dict(enumerate(other))) != want.hexdigest()
+
+
+def test_staging_is_chosen_by_the_backend_and_the_device_memory_left():
+    from globex_jax.checkpoint import choose_staging
+
+    gib = 2**30
+    fits = dict(bytes_limit=80 * gib, bytes_in_use=10 * gib, peak_bytes_in_use=20 * gib)
+    assert choose_staging("auto", "gpu", [fits, fits], 5 * gib) == "device"
+    assert choose_staging("auto", "gpu", [fits, dict(fits, peak_bytes_in_use=70 * gib)], 5 * gib) == "host"
+    assert choose_staging("auto", "gpu", [fits], 53 * gib) == "host"  # 20 + 53 > 72 = 90% of 80
+    assert choose_staging("auto", "gpu", [None], gib) == "host"  # no memory figures: the safe way
+    assert choose_staging("auto", "gpu", [{}], gib) == "host"
+    assert choose_staging("auto", "cpu", [fits], gib) == "host"
+    assert choose_staging("device", "cpu", [], gib) == "device" and choose_staging("host", "gpu", [fits], 0) == "host"
+    with pytest.raises(ValueError, match="checkpoint staging: one of auto, host, device, got 'disk'"):
+        choose_staging("disk", "gpu", [fits], 0)
+    with pytest.raises(ValueError, match="got 'disk'"):
+        Checkpoints("/nonexistent/never-made", 2, "disk")
+
+
+def test_device_staging_stops_and_resumes_to_the_straight_run(straight, tmp_path, capsys):
+    """The checkpoints staged through a device copy restore to the same run, bit for bit."""
+    out = tmp_path / "run"
+    assert main([*RUN, "--out", str(out), "--stop-after", "3", "--checkpoint-staging", "device"]) == 0
+    assert complete(out) == [2, 3]
+    code, _ = resume(out, capsys, "--checkpoint-staging", "device")
+    assert code == 0
+    assert_same_run(out, straight)
 
 
 def test_no_checkpoint_yet_is_a_clear_error(straight, tmp_path, capsys):
