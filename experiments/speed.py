@@ -60,6 +60,11 @@ by default), flax's layers (with and without `gemm_reductions`) against the fuse
 backward wall time (a loop of dependent calls compiled as one program), counted matmul TFLOP/s, HBM bytes by
 the HLO count and GB/s, and the error of its output and gradients against float32 layers at highest.
 
+`python -m experiments.speed checkpoint`: what a checkpoint costs a run, on the real TrainState of `--seeds`
+seeds: for each `--staging`, the time save() holds the run up, the next epoch's time against the best epoch
+without a save (`--no-epoch`: the saves alone), the save's time on its background thread and what is left of it
+after the epoch.
+
 Every subcommand only prints unless `--out FILE` names a markdown file to append its table to.
 """
 

@@ -114,7 +114,7 @@ def test_bad_field_exits_2(capsys):
     assert "matmul_precision" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("tool", ["envs", "trainer", "profile"])
+@pytest.mark.parametrize("tool", ["envs", "trainer", "profile", "checkpoint"])
 def test_out_defaults_to_print_only(tool):
     """No subcommand writes a file unless `--out FILE` asks for one (the tracked BENCHMARKS.md above all)."""
     assert speed.build_parser().parse_args([tool]).out == ""
@@ -576,3 +576,29 @@ def test_kernels_tool_times_flax_layers_and_fused_kernels(tmp_path, capsys):
     assert speed.main(["kernels", "--launch", "64"]) == 2
     assert speed.main(["kernels", "--hidden", "300"]) == 2
     assert "multiples of 64" in capsys.readouterr().err
+
+
+def test_checkpoint_tool_times_each_staging_and_removes_its_checkpoints(tmp_path, capsys):
+    """`speed checkpoint --no-epoch` on the tiny point robot: one row per staging and save, with the staging
+    auto chose (host on the CPU backend), the background write's time, and the checkpoints removed; bad
+    arguments exit 2 before anything is built."""
+    out, where = tmp_path / "ckpt.md", tmp_path / "ckpts"
+    assert speed.main(["checkpoint", "--env", "point-robot", "--preset", "tiny", "--seeds", "2", "--staging",
+                       "host,device,auto", "--saves", "2", "--no-epoch", "--dir", str(where), "--out", str(out)]) == 0
+    rows = [line for line in out.read_text().splitlines() if line.startswith("| host") or line.startswith("| device")
+            or line.startswith("| auto")]
+    assert [r.split(" | ")[:2] for r in rows] == [["| host (host)", "1"], ["| host (host)", "2"],
+                                                  ["| device (device)", "1"], ["| device (device)", "2"],
+                                                  ["| auto (host)", "1"], ["| auto (host)", "2"]]
+    for r in rows:
+        cells = [c.strip() for c in r.strip("|").split("|")]
+        assert float(cells[2]) >= 0 and cells[3] == "n/a" and float(cells[6]) > 0, r
+    assert not where.exists()
+    capsys.readouterr()
+    assert speed.main(["checkpoint", "--env", "point-robot", "--preset", "tiny", "--staging", "disk"]) == 2
+    assert "--staging" in capsys.readouterr().err
+    assert speed.main(["checkpoint", "--env", "point-robot", "--preset", "tiny", "--seeds", "1,2"]) == 2
+    assert "--seeds" in capsys.readouterr().err
+    where.mkdir()
+    assert speed.main(["checkpoint", "--env", "point-robot", "--preset", "tiny", "--dir", str(where)]) == 2
+    assert "--dir" in capsys.readouterr().err and where.exists()
