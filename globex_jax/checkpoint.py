@@ -34,10 +34,9 @@ import contextlib
 import hashlib
 import os
 import sys
+import time
 from concurrent.futures import Future, ThreadPoolExecutor
 from typing import Any, Callable
-
-import time
 
 import jax
 import jax.numpy as jnp

@@ -585,8 +585,7 @@ def test_checkpoint_tool_times_each_staging_and_removes_its_checkpoints(tmp_path
     out, where = tmp_path / "ckpt.md", tmp_path / "ckpts"
     assert speed.main(["checkpoint", "--env", "point-robot", "--preset", "tiny", "--seeds", "2", "--staging",
                        "host,device,auto", "--saves", "2", "--no-epoch", "--dir", str(where), "--out", str(out)]) == 0
-    rows = [line for line in out.read_text().splitlines() if line.startswith("| host") or line.startswith("| device")
-            or line.startswith("| auto")]
+    rows = [line for line in out.read_text().splitlines() if line.startswith(("| host", "| device", "| auto"))]
     assert [r.split(" | ")[:2] for r in rows] == [["| host (host)", "1"], ["| host (host)", "2"],
                                                   ["| device (device)", "1"], ["| device (device)", "2"],
                                                   ["| auto (host)", "1"], ["| auto (host)", "2"]]
