@@ -236,6 +236,12 @@ def git_commit() -> str:
     return _git_head()
 
 
+def provenance(args) -> list[str]:
+    """A table's first two bullet lines: the package versions, and the command with its git commit."""
+    command = "python -m experiments.speed " + " ".join(args.argv)
+    return [f"- versions: {versions()}", f"- command: `{command}`; git commit: {git_commit()}"]
+
+
 def _git_head() -> str:
     def git(*cmd):
         return subprocess.run(["git", *cmd], capture_output=True, text=True, check=True).stdout.strip()
@@ -329,8 +335,8 @@ def run_envs(args) -> int:
         floors.clear()  # free this batch size's programs
         braxes.clear()
 
-    command = "python -m experiments.speed " + " ".join(args.argv)
     frames = ", ".join(f"{n} {e.n_frames}" for n, e in envs.items())
+    command = "python -m experiments.speed " + " ".join(args.argv)
     lines = [
         f"- versions: {versions()}",
         f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
@@ -1294,12 +1300,10 @@ def run_trainer(args) -> int:
         rows.append(row)
         print(row, flush=True)
 
-    command = "python -m experiments.speed " + " ".join(args.argv)
     no_floor = ("the env is pure JAX (no MJX step)" if env.name not in MJX_ENVS else
                 "--no-floor" if args.no_floor else "no rollout phase timed")
     lines = [
-        f"- versions: {versions()}",
-        f"- command: `{command}`; git commit: {git_commit()}",
+        *provenance(args),
         f"- config: {cfg.env} {cfg.algo}, preset {args.preset}, matmul_precision {prec}, compute_dtype "
         f"{dtype}{f', pad_hidden_to {cfg.pad_hidden_to}' if cfg.pad_hidden_to else ''}"
         f"{''.join(f', {name} true' for name in SPEED_SWITCHES if getattr(cfg, name))}"
@@ -1525,10 +1529,8 @@ def run_profile(args) -> int:
             f"| {r['count'] / steps:.2f} | {r['us'] / steps:.1f} | {100 * r['us'] / steps / max(busy, 1e-9):.1f} "
             f"| {src[-90:]} |"
         )
-    command = "python -m experiments.speed " + " ".join(args.argv)
     lines = [
-        f"- versions: {versions()}",
-        f"- command: `{command}`; git commit: {git_commit()}",
+        *provenance(args),
         f"- {cfg.env} {cfg.algo}, preset {args.preset}, {seeds} seed(s), matmul_precision {cfg.matmul_precision}, "
         f"phase {args.phase}" + (f" ({steps} gradient steps)" if args.phase == "train"
                                  else f" of epoch 0, {timed_epoch_kind(cfg)}"),
@@ -1656,10 +1658,8 @@ def run_kernels(args) -> int:
     header = ["| program | launch (rows x warps) | compile s (fwd + bwd) | forward us | forward + backward us "
               "| TFLOP/s (fwd + bwd, counted) | HBM MB (fwd + bwd, HLO count) | GB/s | max rel err y | "
               "max rel err grads |", "|---|---|---|---|---|---|---|---|---|---|"]
-    command = "python -m experiments.speed " + " ".join(args.argv)
     lines = [
-        f"- versions: {versions()}",
-        f"- command: `{command}`; git commit: {git_commit()}",
+        *provenance(args),
         f"- the critic's MLP: {args.seeds} seed(s) vmapped, {args.rows} rows, input {args.input}, hidden "
         f"{'-'.join(map(str, hidden))}, 1-wide output; compute_dtype {args.dtype}, matmul_precision "
         f"{args.matmul_precision}; forward + backward: the value and the gradients of sum(sin(y)) with respect to "
@@ -1741,10 +1741,8 @@ def run_checkpoint(args) -> int:
                 ckpt.close()
     finally:
         shutil.rmtree(args.dir, ignore_errors=True)
-    command = "python -m experiments.speed " + " ".join(args.argv)
     lines = [
-        f"- versions: {versions()}",
-        f"- command: `{command}`; git commit: {git_commit()}",
+        *provenance(args),
         f"- {env.name}, {cfg.algo}, preset {args.preset}{' ' + ' '.join(args.sets) if args.sets else ''}; "
         f"{seeds[0]} seed(s) vmapped; TrainState {state_gib:.2f} GiB (all seeds); init {init_s:.1f} s"
         + (f"; the epoch compiled in {compile_s:.1f} s" if compile_s is not None else ""),
