@@ -140,10 +140,25 @@ def _shapes(tree: Any) -> dict[str, str]:
             for path, leaf in jax.tree_util.tree_flatten_with_path(tree)[0]}
 
 
+def _config_defaults() -> dict:
+    """Config's field defaults as JSON would hold them (tuples as lists)."""
+    import dataclasses
+
+    from globex_jax.config import Config
+
+    return {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
+            for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
+
+
 def _config_differences(expect: dict, meta: dict) -> list[str]:
+    """What differs between the config and runs a checkpoint was written by and those of this process. A field
+    the checkpoint's record lacks (it was written before the field existed) counts as the field's default, the
+    behaviour from before it, as a config.json without it does."""
     if "config" not in meta or "runs" not in meta:
         return ["it has no config record (not written by experiments.train)"]
-    there, here = meta["config"], expect["config"]
+    defaults = _config_defaults()
+    there = dict({k: v for k, v in defaults.items() if k in expect["config"]}, **meta["config"])
+    here = expect["config"]
     out = [f"{k} {there.get(k)!r} there, {here.get(k)!r} here" for k in sorted(set(there) | set(here))
            if there.get(k) != here.get(k)]
     if meta["runs"] != expect["runs"]:

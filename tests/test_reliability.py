@@ -279,6 +279,36 @@ def test_a_checkpoint_of_another_config_is_refused_naming_the_field(straight, tm
     assert "was written by a different config" in err and expect in err
 
 
+def _drop_from_both_records(out, field):
+    """As if the run had been written before `field` existed: neither its config.json nor its checkpoints'
+    records name it."""
+    saved = json.load(open(out / "config.json"))
+    del saved["config"][field]
+    json.dump(saved, open(out / "config.json", "w"))
+    for epoch in complete(out):
+        path = out / "checkpoints" / str(epoch) / "meta" / "metadata"
+        meta = json.loads(path.read_text())
+        del meta["config"][field]
+        path.write_text(json.dumps(meta))
+
+
+def test_a_checkpoint_written_before_a_field_existed_resumes_with_its_default(straight, tmp_path, capsys):
+    """A field the records lack counts as its default (the behaviour before it existed): the run resumes. Where
+    this process's value is not the default (set on the command line of a fresh run, say), it is refused."""
+    from globex_jax.checkpoint import _config_differences
+
+    out = tmp_path / "run"
+    shutil.copytree(straight, out)
+    _drop_from_both_records(out, "paired_critics")  # RUN leaves it at its default, False
+    code, err = resume(out, capsys)
+    assert code == 0, err
+    assert f"from epoch {EPOCHS} of {EPOCHS}" in err
+    meta = json.loads((out / "checkpoints" / str(EPOCHS) / "meta" / "metadata").read_text())
+    here = dict(meta["config"], paired_critics=True)
+    assert _config_differences(dict(config=here, runs=meta["runs"]), meta) == ["paired_critics False there, True here"]
+    assert _config_differences(dict(config=dict(here, paired_critics=False), runs=meta["runs"]), meta) == []
+
+
 def test_stored_arrays_unlike_the_config_s_are_refused_not_cast(straight):
     """Orbax would cast a stored int32 into a requested float32; a changed TrainState must not load silently."""
     exp, _, _ = setup(build_parser().parse_args(["--resume", str(straight)]))
