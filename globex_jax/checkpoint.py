@@ -218,7 +218,6 @@ class Checkpoints:
         self.last_staging = staging
         if staging == "device":
             staged = _device_copy(states)  # queued before the next epoch, which may then donate `states`
-            states = None
 
             def to_host():
                 host = jax.device_get(staged)
