@@ -31,6 +31,7 @@ the target it is given, on however many devices the resuming process uses.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import hashlib
 import os
 import sys
@@ -43,7 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import orbax.checkpoint as ocp
 
-from globex_jax.config import ConfigError
+from globex_jax.config import Config, ConfigError
 
 CHECKPOINTS = "checkpoints"
 
@@ -64,13 +65,17 @@ def state_digest(states: Any) -> str:
     return h.hexdigest()
 
 
+def _check_staging(staging: str) -> None:
+    if staging not in STAGINGS:
+        raise ValueError(f"checkpoint staging: one of {', '.join(STAGINGS)}, got {staging!r}")
+
+
 def choose_staging(staging: str, platform: str, stats: list[dict | None], per_device_bytes: int) -> str:
     """`host` or `device` for a save of a state taking `per_device_bytes` on each of the devices whose
     `memory_stats()` are `stats`. `auto` picks `device` off the CPU backend when every device reports its
     allocator's limit and the copy fits under 90% of it beside the process's peak so far (which includes an
     epoch's temporary buffers once one has run)."""
-    if staging not in STAGINGS:
-        raise ValueError(f"checkpoint staging: one of {', '.join(STAGINGS)}, got {staging!r}")
+    _check_staging(staging)
     if staging != "auto":
         return staging
     if platform == "cpu" or not stats:
@@ -142,10 +147,6 @@ def _shapes(tree: Any) -> dict[str, str]:
 
 def _config_defaults() -> dict:
     """Config's field defaults as JSON would hold them (tuples as lists)."""
-    import dataclasses
-
-    from globex_jax.config import Config
-
     return {f.name: list(f.default) if isinstance(f.default, tuple) else f.default
             for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
 
@@ -170,7 +171,7 @@ class Checkpoints:
     """Save and restore one run directory's checkpoints; pruned to `max_to_keep`."""
 
     def __init__(self, run_dir: str, max_to_keep: int, staging: str = "host"):
-        choose_staging(staging, "cpu", [], 0)  # a bad name fails here, before any save
+        _check_staging(staging)  # a bad name fails here, before any save
         self.staging = staging
         self.last_staging: str | None = None  # what the latest save used
         self.last_write_s: float | None = None  # the latest completed save's background time
