@@ -115,6 +115,7 @@ def _networks(fused, **kw):
     return Networks(cfg, env.obs_size, env.action_size, 5)
 
 
+@pytest.mark.slow  # an option off by default (slower on the GPUs measured); the kernels' own tests stay in make test
 def test_networks_with_fused_critics_are_the_same_networks():
     """The flag changes no parameter; the critics' outputs and gradients agree with flax's bfloat16 MLP within
     bfloat16's rounding; the padded units' gradients stay exactly zero."""
@@ -180,6 +181,7 @@ def test_fused_mlp_refuses_what_it_cannot_run():
         kernels.fused_mlp(jnp.ones((4, 8)), ks, bs)
 
 
+@pytest.mark.slow
 def test_trainer_updates_match():
     """Three jitted GLOBEX updates (every loss) from the same state with the flag on follow the flag-off run
     within bfloat16's rounding."""

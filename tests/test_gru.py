@@ -273,6 +273,7 @@ def test_bad_local_encoder_settings_name_the_field(overrides, field):
         validate(cfg, env)
 
 
+@pytest.mark.slow  # the GRU's updates and rollout are checked in make test; this is the CLI around them
 def test_tiny_compiled_epoch_through_the_cli(tmp_path):
     from experiments.train import main
 

@@ -15,7 +15,8 @@ from globex_jax.run import seed_keys
 from globex_jax.trainer import adam_step
 from tests.conftest import tiny_config
 
-ALGOS = ("metacure", "globex-metacure")
+# GLOBEX-MetaCURE's variant of each test in the slow tier: MetaCURE's covers the code they share in `make test`
+ALGOS = ("metacure", pytest.param("globex-metacure", marks=pytest.mark.slow))
 
 
 class Setup:

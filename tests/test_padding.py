@@ -51,7 +51,7 @@ def test_padded_networks_start_from_the_unpadded_values_and_compute_the_same_fun
                                atol=1e-6)
 
 
-@pytest.mark.parametrize("algo", ["globex", "pearl"])
+@pytest.mark.parametrize("algo", ["globex", pytest.param("pearl", marks=pytest.mark.slow)])
 def test_padded_updates_match_and_keep_the_extra_units_at_zero(algo):
     """Three fused updates from the same initial state: the real blocks follow the unpadded run, the padded
     units' weights, biases and Adam moments stay exactly zero."""

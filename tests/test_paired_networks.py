@@ -91,8 +91,9 @@ def test_pairing_merges_the_matmuls():
                                                                   _dots(paired_encoders=True))
 
 
-@pytest.mark.parametrize("extra", [{}, {"local_prior": "normal", "local_init": "normal"},
-                                   {"sample_local_embedding": False, "gemm_reductions": True}])
+@pytest.mark.parametrize("extra", [  # the two other settings in the slow tier
+    {}, pytest.param({"local_prior": "normal", "local_init": "normal"}, marks=pytest.mark.slow),
+    pytest.param({"sample_local_embedding": False, "gemm_reductions": True}, marks=pytest.mark.slow)])
 def test_paired_encoders_updates_match(extra):
     """Three jitted GLOBEX updates (every loss) from the same state follow the unpaired run to float32 rounding."""
     (s0, m0), (s1, m1) = (three_updates(paired_encoders=paired, **extra) for paired in (False, True))

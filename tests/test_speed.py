@@ -559,6 +559,7 @@ def test_rollout_figures_count_each_familys_collection_by_hand():
     assert (steps, sequential, B) == (80, 40, 6)
 
 
+@pytest.mark.slow  # the fused kernels' tool (an option off by default)
 def test_kernels_tool_times_flax_layers_and_fused_kernels(tmp_path, capsys):
     """`speed kernels` on a small critic: a row for flax's layers (with and without gemm_reductions) and one per
     fused launch, each with its timings and its error against the float32 layers, appended to --out; a bad
