@@ -16,7 +16,7 @@ source scripts/gpu_lib.sh
 ENV=${ENV:-cheetah-vel}; PRESET=${PRESET:-paper}; EPOCHS=${EPOCHS:-50}; SEEDS=${SEEDS:-0,1,2,3,4}; LIMIT=${LIMIT:-520}
 RUNS=runs/parity; CACHE=runs/xla-cache; mkdir -p "$RUNS"
 # NAME=FLAGS items separated by ';'; the first is the reference.
-SETTINGS=${SETTINGS:-"highest=--set matmul_precision=highest;fast=--set matmul_precision=high --set compute_dtype=bfloat16 --set pad_hidden_to=64 --set gemm_reductions=true --set paired_critics=true --set paired_encoders=true"}
+SETTINGS=${SETTINGS:-"highest=--set matmul_precision=highest;fast=$GPU_FAST_SET"}
 IFS=';' read -r -a items <<< "$SETTINGS"
 names=(); for item in "${items[@]}"; do names+=("${item%%=*}"); done
 N=${#names[@]}; t0=$(date +%s)

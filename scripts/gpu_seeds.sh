@@ -12,8 +12,7 @@ t0=$(date +%s)
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"
 source scripts/gpu_env.sh || exit 1
 HBM=$(nvidia-smi -L 2>/dev/null | grep -q H200 && echo 4800 || echo 3350)
-FAST=(--set matmul_precision=high --set compute_dtype=bfloat16 --set pad_hidden_to=64 --set gemm_reductions=true
-      --set paired_critics=true --set paired_encoders=true)
+read -r -a FAST <<< "$GPU_FAST_SET"
 timeout "${SWEEP_LIMIT:-420}" python -m experiments.speed trainer --env cheetah-vel --seeds "${SEEDS:-5,10,20,40}" \
   --phases train --no-fused --no-floor --repeats 2 --set grad_steps_per_epoch="${STEPS:-500}" "${FAST[@]}" \
   --hbm-gbs "$HBM" --out "$OUT/seeds-fast.md" 2>&1 | grep -v -i warn | tail -40
