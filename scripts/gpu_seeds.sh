@@ -11,11 +11,10 @@ set -u
 t0=$(date +%s)
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"
 source scripts/gpu_env.sh || exit 1
-HBM=$(nvidia-smi -L 2>/dev/null | grep -q H200 && echo 4800 || echo 3350)
 read -r -a FAST <<< "$GPU_FAST_SET"
 timeout "${SWEEP_LIMIT:-420}" python -m experiments.speed trainer --env cheetah-vel --seeds "${SEEDS:-5,10,20,40}" \
   --phases train --no-fused --no-floor --repeats 2 --set grad_steps_per_epoch="${STEPS:-500}" "${FAST[@]}" \
-  --hbm-gbs "$HBM" --out "$OUT/seeds-fast.md" 2>&1 | grep -v -i warn | tail -40
+  --out "$OUT/seeds-fast.md" 2>&1 | grep -v -i warn | tail -40
 left=$(( ${LIMIT:-560} - ($(date +%s) - t0) ))
 echo "sweep done at $(( $(date +%s) - t0 )) s; $left s left"
 if [ "$left" -gt 150 ]; then
