@@ -41,6 +41,11 @@ the reward reads), pooled over steps for the KS test and averaged per episode; t
 rate and how far the hand strays from the reference's hand (max over steps, mean and max over episodes). The
 perturbed reference moves the state after the reset by 1e-7 U(-1, 1) per element.
 
+`--niter [--batch B] [--steps H] [--actions uniform,bangbang,zero,sine] [--settings default;I,L]` counts, in
+MJX, the Newton iterations each physics step takes, per episode and as the vmapped batch's maximum (MJX's
+solver loop runs until every episode of the batch has converged or reached `iterations`, so the batch pays its
+maximum), over H control steps from the env's reset, and times the same program under each action pattern.
+
 `--mjx LIST` reruns the random-action episodes of the listed settings in MJX (the env itself,
 float32, `env.reset_to` + `env.step` in a vmapped scan) and compares them with the native
 reference the same way: the statistics of the engine that trains, not only of MuJoCo.
@@ -657,6 +662,145 @@ def cost_rows(robot, settings, batch: int, steps: int, repeats: int, log):
     return rows
 
 
+ACTION_PATTERNS = ("uniform", "bangbang", "zero", "sine")
+
+
+def _actions(pattern: int, key, t, batch: int, nu: int):
+    """Actions [batch, nu] at control step t for a pattern's index in ACTION_PATTERNS: uniform in [-1, 1] each
+    step (the floor's and the env benchmark's), its signs (bang-bang), zero, or a smooth periodic gait (each
+    joint a sine of its own phase, each episode its own amplitude in [0.6, 1])."""
+    import jax
+    import jax.numpy as jnp
+
+    k_u, k_amp = jax.random.split(key)
+    u = jax.random.uniform(k_u, (batch, nu), minval=-1.0, maxval=1.0)
+    sine = jnp.sin(0.5 * t + jnp.arange(nu)) * (0.6 + 0.4 * jax.random.uniform(k_amp, (batch, 1)))
+    return jax.lax.switch(pattern, [lambda: u, lambda: jnp.sign(u), lambda: jnp.zeros_like(u), lambda: sine])
+
+
+class _SolverTrips:
+    """While tracing inside it, every `jax.lax.while_loop` of MJX's constraint solver also reports each
+    episode's Newton iteration count (its loop state's `solver_niter`) through a debug callback. MJX's solver
+    keeps the count in its loop state but does not write it back to Data. Under vmap the callback runs once per
+    episode, so a vmapped physics step adds `batch` counts in order. A diagnostic: it swaps the name `jax` in
+    MJX's solver module for the duration of a trace, and `solver_trips` checks the number of counts it got."""
+
+    def __init__(self):
+        self.counts: list[int] = []
+
+    def __enter__(self):
+        import jax
+        import mujoco.mjx._src.solver as solver_module
+
+        counts = self.counts
+
+        def while_loop(cond, body, init):
+            out = jax.lax.while_loop(cond, body, init)
+            jax.debug.callback(lambda n: counts.append(int(n)), out.solver_niter)
+            return out
+
+        lax = type("lax", (), {"__getattr__": lambda _, n: getattr(jax.lax, n),
+                               "while_loop": staticmethod(while_loop)})()
+        shim = type("jax", (), {"__getattr__": lambda _, n: getattr(jax, n), "lax": lax})()
+        self._module, self._saved = solver_module, solver_module.jax
+        solver_module.jax = shim
+        return self
+
+    def __exit__(self, *exc):
+        self._module.jax = self._saved
+        return False
+
+
+def solver_trips(robot, settings, batch: int, steps: int, patterns, repeats: int, log):
+    """Per setting and action pattern: the Newton iterations each physics step took, per episode and as the
+    batch's maximum (what a vmapped step runs: MJX's solver loop goes on until every episode of the batch has
+    converged or reached `iterations`), over `steps` control steps of `batch` episodes from the env's reset,
+    and the ms per control step of the same program (traced without the counter) under each pattern, the
+    patterns' samples interleaved and the best of `repeats` kept. With 1 iteration MJX runs no loop: 1 a step."""
+    import jax
+    import jax.numpy as jnp
+
+    from envs.registry import env_class
+
+    cls = env_class(ROBOTS[robot][0])
+    rows = []
+    for text in settings:
+        if text == "default":  # the robot's own default (envs/README.md, "Solver options")
+            label, opts, draw = text, cls.default_solver, None
+        else:
+            label, opts, draw = parse_setting(text)
+        if draw is not None:
+            raise ValueError(f"--niter: {text!r} is a perturbed start; give default, ref or I,L settings")
+        env = cls(solver=opts)
+        its, ls, damp = resolved(cls, opts)
+        tasks = env.sample_tasks(jax.random.PRNGKey(1), batch)
+
+        def episode(key, pattern, env=env, tasks=tasks):
+            k0, k1 = jax.random.split(key)
+            state = jax.vmap(env.reset)(jax.random.split(k0, batch), tasks)
+
+            def body(carry, t):
+                s, k = carry
+                k, ka = jax.random.split(k)
+                s = jax.vmap(env.step)(s, _actions(pattern, ka, t, batch, env.action_size), tasks)
+                return (s, k), s.obs[:, 0]
+
+            return jax.lax.scan(body, (state, k1), jnp.arange(steps, dtype=jnp.float32))[1]
+
+        timed = jax.jit(episode)
+        jax.block_until_ready(timed(jax.random.PRNGKey(0), 0))
+        best = {p: float("inf") for p in patterns}
+        for r in range(repeats):
+            for p in patterns:
+                t0 = time.perf_counter()
+                jax.block_until_ready(timed(jax.random.PRNGKey(10 + r), ACTION_PATTERNS.index(p)))
+                best[p] = min(best[p], time.perf_counter() - t0)
+        per_pattern = {}
+        if its == 1:
+            per_pattern = {p: np.ones((steps * env.n_frames, batch), int) for p in patterns}
+        else:
+            # the env's MJX entry points are nested jits, cached once traced: clear them so that the counted
+            # program traces the solver afresh inside the counter, and again so that no later program reuses it
+            jax.clear_caches()
+            with _SolverTrips() as trips:
+                counted = jax.jit(episode)
+                for p in patterns:
+                    trips.counts.clear()
+                    jax.block_until_ready(counted(jax.random.PRNGKey(0), ACTION_PATTERNS.index(p)))
+                    jax.effects_barrier()
+                    # one count per episode for the reset's forward pass, then one per episode and physics step
+                    want = batch * (1 + steps * env.n_frames)
+                    if len(trips.counts) != want:
+                        raise RuntimeError(f"--niter: the solver reported {len(trips.counts)} iteration counts, "
+                                           f"expected {want}: MJX's solver no longer runs as this counter assumes")
+                    per_pattern[p] = np.asarray(trips.counts[batch:]).reshape(steps * env.n_frames, batch)
+            jax.clear_caches()
+        for p in patterns:
+            per = per_pattern[p]
+            top = per.max(axis=1)
+            row = {"robot": robot, "env": cls.name, "setting": label, "iterations": its, "ls_iterations": ls,
+                   "eulerdamp": damp, "actions": p, "batch": batch, "steps": steps, "frames": env.n_frames,
+                   "niter_mean": float(per.mean()), "niter_at_cap": float((per == its).mean()),
+                   "batch_max_mean": float(top.mean()), "batch_at_cap": float((top == its).mean()),
+                   "niter_counts": np.bincount(per.ravel(), minlength=its + 1).tolist(),
+                   "ms_per_step": best[p] / steps * 1e3, "repeats": repeats}
+            rows.append(row)
+            log(row)
+    return rows
+
+
+def trips_table(rows) -> str:
+    out = [("| robot | setting (it, ls) | batch | actions | iterations a step: mean per episode | per episode at the cap "
+            "| batch's max: mean | batch's max at the cap | ms / control step |"),
+           "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        out.append(f"| {r['robot']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}) | {r['batch']} "
+                   f"| {r['actions']} "
+                   f"| {r['niter_mean']:.2f} | {r['niter_at_cap']:.1%} | {r['batch_max_mean']:.2f} "
+                   f"| {r['batch_at_cap']:.1%} | {r['ms_per_step']:.2f} |")
+    return "\n".join(out)
+
+
 def markdown(rows) -> str:
     head = ("| robot | env | engine | setting (it, ls) | mean return ± s.e. | Δ / ref s.e. | KS p (steps) "
             "| KS p (episodes) | mean v | mean length | unstable | pass | full H: Δ / ref s.e., KS p | full H pass |")
@@ -788,6 +932,13 @@ def summary_table(stat_rows, cost_rows, skip_settings=()) -> str:
     return "\n".join(lines)
 
 
+def write_rows(path: str, argv, rows, **extra) -> None:
+    """The rows as JSON at `path`, with the command that made them, the date and `extra` (machine, versions)."""
+    with open(path, "w") as f:
+        json.dump({"command": "python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None else argv),
+                   "date": datetime.date.today().isoformat(), **extra, "rows": rows}, f, indent=1)
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--robots", default=",".join(ROBOTS), help=f"comma-separated, of {', '.join(ROBOTS)}")
@@ -802,9 +953,15 @@ def main(argv=None) -> int:
     p.add_argument("--policy-only", action="store_true", help="only the policy's episodes")
     p.add_argument("--cost", action="store_true",
                    help="instead of statistics: ms per control step of each setting's env.step in MJX, vmapped")
-    p.add_argument("--batch", type=int, default=64, help="--cost: episodes stepped together")
-    p.add_argument("--steps", type=int, default=20, help="--cost: control steps per timed scan")
-    p.add_argument("--repeats", type=int, default=5, help="--cost: interleaved samples, best kept")
+    p.add_argument("--niter", action="store_true",
+                   help="instead of statistics: the Newton iterations a physics step takes in MJX, per episode and "
+                   "as the vmapped batch's maximum, and the ms per control step, per setting and --actions")
+    p.add_argument("--actions", default=",".join(ACTION_PATTERNS),
+                   help=f"--niter: action patterns, of {', '.join(ACTION_PATTERNS)}")
+    p.add_argument("--batch", type=int, default=64, help="--cost, --niter: episodes stepped together")
+    p.add_argument("--steps", type=int, default=20,
+                   help="--cost: control steps per timed scan; --niter: control steps from the reset (e.g. 200)")
+    p.add_argument("--repeats", type=int, default=5, help="--cost, --niter: interleaved samples, best kept")
     p.add_argument("--out", default="", help="JSON file for every row (with the command and date)")
     p.add_argument("--parity", action="store_true",
                    help="instead of statistics: MJX (x64) against native MuJoCo on the same options, per setting")
@@ -815,11 +972,19 @@ def main(argv=None) -> int:
                    "--settings then names settings to leave out")
     args = p.parse_args(argv)
     if args.table:
-        stats, costs = [], []
+        stats, costs, trips = [], [], []
         for path in args.table:
             with open(path) as f:
                 rows = json.load(f)["rows"]
+            if rows and "niter_mean" in rows[0]:  # --niter's
+                trips.extend(rows)
+                continue
             (costs if rows and "ms_per_step" in rows[0] else stats).extend(rows)
+        if trips:
+            print(trips_table(trips))
+            if not (stats or costs):
+                return 0
+            print()
         skip = [t for t in args.settings.split(";") if t]
         arm = [r for r in stats if "hand_stray_max" in r]
         print(summary_table([r for r in stats if r not in arm], costs, skip))
@@ -861,10 +1026,28 @@ def main(argv=None) -> int:
             print(f"| {r['robot']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}) | {errs} "
                   f"| {sum(r['native_unstable'])} |")
         if args.out:
-            with open(args.out, "w") as f:
-                json.dump(dict(command="python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None
-                                                                                  else argv),
-                               date=datetime.date.today().isoformat(), rows=rows), f, indent=1)
+            write_rows(args.out, argv, rows)
+        return 0
+    if args.niter:
+        from experiments.speed import git_commit, machine, versions
+
+        patterns = [a for a in args.actions.split(",") if a]
+        bad = [a for a in patterns if a not in ACTION_PATTERNS]
+        if bad or not patterns:
+            p.error(f"--actions: unknown {', '.join(bad) or '(none given)'}; allowed: {', '.join(ACTION_PATTERNS)}")
+        if any(r in SAWYER for r in robots):
+            p.error("--niter: the Sawyer arm's episodes are mocap-driven; leave sawyer-reach and sawyer-reach-wall "
+                    "out")
+        if args.batch < 1 or args.steps < 1 or args.repeats < 1:
+            p.error("--batch, --steps and --repeats must be at least 1")
+        for robot in robots:
+            settings = args.settings.split(";") if args.settings else ["default"]  # the robot's own
+            rows += solver_trips(robot, settings, args.batch, args.steps, patterns, args.repeats, log)
+        print(trips_table(rows))
+        meta = dict(machine=machine(), versions=versions(), commit=git_commit())
+        print(meta)
+        if args.out:
+            write_rows(args.out, argv, rows, **meta)
         return 0
     if args.cost:
         from experiments.speed import git_commit, machine, versions
@@ -880,10 +1063,7 @@ def main(argv=None) -> int:
         meta = dict(machine=machine(), versions=versions(), commit=git_commit())
         print(meta)
         if args.out:
-            with open(args.out, "w") as f:
-                json.dump(dict(command="python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None
-                                                                                  else argv),
-                               date=datetime.date.today().isoformat(), **meta, rows=rows), f, indent=1)
+            write_rows(args.out, argv, rows, **meta)
         return 0
     mjx = [s for s in args.mjx.split(";") if s]
     if grid(robots[0])[0] != "ref":
@@ -901,9 +1081,7 @@ def main(argv=None) -> int:
         print()
         print(sawyer_table(arm))
     if args.out:
-        with open(args.out, "w") as f:
-            json.dump(dict(command="python -m experiments.physics " + " ".join(sys.argv[1:] if argv is None else argv),
-                           date=datetime.date.today().isoformat(), rows=rows), f, indent=1)
+        write_rows(args.out, argv, rows)
         print(f"wrote {args.out}")
     return 0
 

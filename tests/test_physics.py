@@ -113,3 +113,37 @@ def test_sawyer_refuses_what_it_cannot_run():
         physics.main(["--robots", "sawyer-reach", "--parity", "--settings", "ref"])
     with pytest.raises(SystemExit):  # every row is compared with the reference: it must come first
         physics.main(["--robots", "sawyer-reach", "--settings", "8,8;ref"])
+
+
+def test_niter_refuses_bad_input_before_compiling(capsys):
+    for argv in (["--niter", "--robots", "cheetah", "--actions", "uniform,spin"],
+                 ["--niter", "--robots", "sawyer-reach"],
+                 ["--niter", "--robots", "cheetah", "--batch", "0"]):
+        with pytest.raises(SystemExit) as e:
+            physics.main(argv)
+        assert e.value.code == 2
+    err = capsys.readouterr().err
+    assert "unknown spin" in err and "mocap" in err and "at least 1" in err
+
+
+@pytest.mark.slow
+def test_niter_counts_each_episodes_newton_iterations():
+    """The counter gets one count per episode and physics step, each within [1, iterations]; the batch's max
+    bounds every episode's; 1 iteration runs no loop; MJX's solver module is left as it was."""
+    import jax
+    import mujoco.mjx._src.solver as solver_module
+
+    rows = physics.solver_trips("cheetah", ["default", "1,4"], 3, 2, ["uniform", "zero"], 1, lambda r: None)
+    assert solver_module.jax is jax
+    by = {(r["setting"], r["actions"]): r for r in rows}
+    for actions in ("uniform", "zero"):
+        r = by["default", actions]
+        assert r["iterations"] == 4 and r["frames"] == 5
+        assert sum(r["niter_counts"]) == 2 * 5 * 3 and r["niter_counts"][0] == 0  # every step iterates
+        assert 1 <= r["niter_mean"] <= r["batch_max_mean"] <= 4
+        assert 0 <= r["niter_at_cap"] <= r["batch_at_cap"] <= 1
+        assert r["ms_per_step"] > 0
+        one = by["1,4", actions]
+        assert one["niter_mean"] == one["batch_max_mean"] == 1.0 and one["batch_at_cap"] == 1.0
+    table = physics.trips_table(rows)
+    assert table.count("\n") == 1 + len(rows)
