@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import threading
 
 import brax
 import jax
@@ -36,6 +37,62 @@ mjx_kinematics = jax.jit(mjx.kinematics)
 mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
 
 
+# ---- the Newton loop with a fixed trip count (`SolverOptions.newton_loop="fixed"`) -------------------------
+# MJX's constraint solver iterates in a `jax.lax.while_loop` until the solution converges or `iterations` is
+# reached. Its trip count is data-dependent, so XLA's GPU runtime evaluates the condition, copies it to the host
+# and waits for the stream to drain before every trip (and once more at the end): about `iterations` + 1 host
+# round trips per physics step. Vmapped, the loop already runs until every episode of the batch is done, each
+# trip computing every episode and keeping the finished ones' state (a select), and a batch of 70 or more
+# episodes reaches the cap on most steps (BENCHMARKS.md section 1.4). The fixed form runs exactly that: a loop of
+# `iterations` trips, each applying the body where the condition holds and keeping the state where it does not,
+# so its results are those of the while loop (the condition is false once `iterations` is reached), with a trip
+# count XLA knows and no host round trip. It costs the skipped trips' work where every episode of the batch
+# would have stopped early. MJX calls `jax.lax.while_loop` through its solver module's name `jax`; while a
+# fixed-loop function is traced, that name is a view of jax whose `lax.while_loop` is the fixed form.
+FIXED_LOOPS_TRACED = [0]  # Newton loops traced in the fixed form (checked by tests/test_envs_mjx.py)
+_SWAP = threading.Lock()
+
+
+def _fixed_trip_while(trips: int):
+    def while_loop(cond, body, init):
+        if not hasattr(init, "solver_niter"):
+            raise RuntimeError("newton_loop='fixed': a while loop other than MJX's Newton loop was met; MJX's "
+                               "solver no longer runs as envs/mjx_base.py assumes")
+        FIXED_LOOPS_TRACED[0] += 1
+
+        def trip(_, ctx):
+            go = cond(ctx)
+            return jax.tree.map(lambda new, old: jnp.where(go, new, old), body(ctx), ctx)
+
+        return jax.lax.fori_loop(0, trips, trip, init)
+
+    return while_loop
+
+
+def _with_fixed_newton_loop(fn):
+    """`fn(m, d)` (an MJX entry point), traced with MJX's Newton loop in the fixed form, as a jitted function."""
+    import mujoco.mjx._src.solver as solver_module
+
+    def traced(m, d):
+        lax = type("lax", (), {"__getattr__": lambda _, name: getattr(jax.lax, name),
+                               "while_loop": staticmethod(_fixed_trip_while(int(m.opt.iterations)))})()
+        view = type("jax", (), {"__getattr__": lambda _, name: getattr(jax, name), "lax": lax})()
+        with _SWAP:  # one trace at a time may see the view (the CLI compiles in a second thread)
+            if solver_module.jax is not jax:
+                raise RuntimeError("newton_loop='fixed': MJX's solver module does not call jax as expected")
+            solver_module.jax = view
+            try:
+                return fn(m, d)
+            finally:
+                solver_module.jax = jax
+
+    return jax.jit(traced)
+
+
+mjx_step_fixed = _with_fixed_newton_loop(mjx.step)
+mjx_forward_fixed = _with_fixed_newton_loop(mjx.forward)
+
+
 def asset_path(xml: str) -> str:
     """The MJCF file `xml` that ships with brax (SPEC section 5)."""
     return os.path.join(os.path.dirname(brax.__file__), "envs", "assets", xml)
@@ -55,6 +112,13 @@ class SolverOptions:
     iterations: int | None = None
     ls_iterations: int | None = None
     eulerdamp: bool | None = None
+    # how MJX runs its Newton loop, not a MuJoCo option: None or "while" (MJX's own while loop), "fixed" (a loop
+    # of `iterations` trips with the same results; see "the Newton loop with a fixed trip count" above)
+    newton_loop: str | None = None
+
+    def __post_init__(self):
+        if self.newton_loop not in (None, "while", "fixed"):
+            raise ValueError(f"newton_loop: expected 'while' or 'fixed', got {self.newton_loop!r}")
 
     def apply(self, m: mujoco.MjModel) -> None:
         if self.solver is not None:
@@ -208,7 +272,8 @@ class MjxEnv(MetaEnv):
         model = self.task_model(task)
         dtype = self._data0.qpos.dtype
         data = self._data0.replace(qpos=qpos.astype(dtype), qvel=qvel.astype(dtype))
-        data = self._post_step(model, mjx_forward(model, data))
+        forward = mjx_forward_fixed if self.solver.newton_loop == "fixed" else mjx_forward
+        data = self._post_step(model, forward(model, data))
         zero = jnp.zeros((), self._data0.qpos.dtype)
         return EnvState(
             obs=self._obs(data, task),
@@ -224,7 +289,8 @@ class MjxEnv(MetaEnv):
     def physics_step(self, model: mjx.Model, data: mjx.Data, ctrl: jax.Array) -> mjx.Data:
         """`n_frames` raw mjx.step calls at a fixed ctrl (the throughput floor)."""
         data = data.replace(ctrl=ctrl)
-        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: mjx_step(model, d), data)
+        step = mjx_step_fixed if self.solver.newton_loop == "fixed" else mjx_step
+        return jax.lax.fori_loop(0, self.n_frames, lambda _, d: step(model, d), data)
 
     def step(self, state, action, task):
         model = self.task_model(task)

@@ -71,6 +71,7 @@ Every subcommand only prints unless `--out FILE` names a markdown file to append
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import datetime
 import os
 import platform
@@ -303,7 +304,10 @@ def run_envs(args) -> int:
     envs = {}
     for name in names:
         env = make_env(name)
-        envs[name] = env if solver is None or solver == env.solver else type(env)(solver=solver)
+        opts = env.solver if solver is None else solver
+        if args.newton_loop != "while":
+            opts = dataclasses.replace(opts, newton_loop=args.newton_loop)
+        envs[name] = env if opts == env.solver else type(env)(solver=opts)
     for batch in batches:
         for name in names:
             env = envs[name]
@@ -341,7 +345,8 @@ def run_envs(args) -> int:
         f"- versions: {versions()}",
         f"- command: `{command}`: scans of {steps} control steps chained to >= 0.2 s a sample;"
         f" ours, floor and brax sampled in turn, best of {repeats} each",
-        f"- git commit: {git_commit()}; solver: {'each env its default' if solver is None else solver}",
+        (f"- git commit: {git_commit()}; solver: {'each env its default' if solver is None else solver}; Newton loop: "
+         f"{args.newton_loop} (ours and the floor)"),
         "- solver options: " + "; ".join(f"{n} {solver_text(e)}" for n, e in envs.items()),
         f"- our frames per control step: {frames}",
     ]
@@ -1774,6 +1779,10 @@ def build_parser() -> argparse.ArgumentParser:
         help="our solver options: default (each env's own), xml (the reference: brax's MJCF options) or "
         "ITER,LS_ITER,EULERDAMP (one set for every env)",
     )
+    p.add_argument("--newton-loop", dest="newton_loop", choices=("while", "fixed"), default="while",
+                   help="how our envs (and the floor) run MJX's Newton loop: MJX's while loop, or a loop of "
+                   "`iterations` trips with the same results and no host round trip a trip on a GPU "
+                   "(envs/mjx_base.py, SolverOptions.newton_loop)")
     p.add_argument("--no-floor", action="store_true", help="skip the raw mjx.step floor")
     p.add_argument("--no-brax", action="store_true", help="skip brax's MJX environments")
     p.add_argument("--out", default="", metavar="FILE",

@@ -381,6 +381,54 @@ def test_nested_jit_mjx_step_computes_what_mjx_step_does(monkeypatch):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+def test_newton_loop_option_is_checked():
+    from envs.mjx_base import SolverOptions
+
+    assert SolverOptions(newton_loop="fixed").newton_loop == "fixed"
+    with pytest.raises(ValueError, match="newton_loop: expected 'while' or 'fixed'"):
+        SolverOptions(newton_loop="scan")
+
+
+@slow
+def test_fixed_newton_loop_gives_the_while_loops_results_with_known_trip_counts():
+    """`newton_loop="fixed"` (envs/mjx_base.py): a vmapped reset and 6 control steps of 4 episodes give the
+    while loop's states bit for bit; the compiled program's Newton loops (the step's and the reset's forward) are
+    the only while loops without a known trip count, and the fixed form leaves none."""
+    import dataclasses
+
+    import envs.mjx_base as mjx_base
+
+    base = make_env("cheetah-vel")
+    fixed = type(base)(solver=dataclasses.replace(base.solver, newton_loop="fixed"))
+    tasks = base.sample_tasks(jax.random.PRNGKey(1), 4)
+    actions = jax.random.uniform(jax.random.PRNGKey(2), (6, 4, base.action_size), minval=-1.0, maxval=1.0)
+
+    def program(env):
+        def run(key):
+            state = jax.vmap(env.reset)(jax.random.split(key, 4), tasks)
+            state, _ = jax.lax.scan(lambda s, a: (jax.vmap(env.step)(s, a, tasks), None), state, actions)
+            return state
+
+        return jax.jit(run)
+
+    mjx_base.mjx_step_fixed.clear_cache()  # so that this test traces them (and counts their loops) afresh
+    mjx_base.mjx_forward_fixed.clear_cache()
+    before = mjx_base.FIXED_LOOPS_TRACED[0]
+    out, unknown = {}, {}
+    for name, env in (("while", base), ("fixed", fixed)):
+        compiled = program(env).lower(jax.random.PRNGKey(0)).compile()
+        whiles = [line for line in compiled.as_text().splitlines() if " while(" in line]
+        unknown[name] = sum("known_trip_count" not in line for line in whiles)
+        out[name] = compiled(jax.random.PRNGKey(0))
+    assert mjx_base.FIXED_LOOPS_TRACED[0] - before == 2  # mjx.step's and mjx.forward's Newton loops
+    assert unknown == {"while": 2, "fixed": 0}
+    import mujoco.mjx._src.solver as solver_module
+
+    assert solver_module.jax is jax  # the view is gone once traced
+    for a, b in zip(jax.tree.leaves(out["while"]), jax.tree.leaves(out["fixed"]), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 @pytest.mark.parametrize("name", ["cheetah-vel", "ant-dir", "humanoid-dir", "hopper-rand-params"])
 def test_reset_noise(name):
     env = make_env(name)
