@@ -13,6 +13,7 @@ out, and `task_model` / `task_mj_model` serve tasks that change the physics.
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import os
 import threading
@@ -50,7 +51,29 @@ mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
 # would have stopped early. MJX calls `jax.lax.while_loop` through its solver module's name `jax`; while a
 # fixed-loop function is traced, that name is a view of jax whose `lax.while_loop` is the fixed form.
 FIXED_LOOPS_TRACED = [0]  # Newton loops traced in the fixed form (checked by tests/test_envs_mjx.py)
-_SWAP = threading.Lock()
+_SWAP = threading.RLock()
+
+
+@contextlib.contextmanager
+def solver_while_loop(while_loop):
+    """While inside (at trace time), MJX's constraint solver calls `while_loop(cond, body, init)` in place of
+    `jax.lax.while_loop`: its module's name `jax` is a view of jax whose `lax.while_loop` is `while_loop`. One
+    thread at a time (the CLI traces in a second thread); refuses to nest, or to run if MJX no longer calls jax
+    through that name."""
+    import mujoco.mjx._src.solver as solver_module
+
+    lax = type("lax", (), {"__getattr__": lambda _, name: getattr(jax.lax, name),
+                           "while_loop": staticmethod(while_loop)})()
+    view = type("jax", (), {"__getattr__": lambda _, name: getattr(jax, name), "lax": lax})()
+    with _SWAP:
+        if solver_module.jax is not jax:
+            raise RuntimeError("MJX's solver module does not call jax as envs/mjx_base.py expects (or a "
+                               "solver_while_loop is already active)")
+        solver_module.jax = view
+        try:
+            yield
+        finally:
+            solver_module.jax = jax
 
 
 def _fixed_trip_while(trips: int):
@@ -71,20 +94,10 @@ def _fixed_trip_while(trips: int):
 
 def _with_fixed_newton_loop(fn):
     """`fn(m, d)` (an MJX entry point), traced with MJX's Newton loop in the fixed form, as a jitted function."""
-    import mujoco.mjx._src.solver as solver_module
 
     def traced(m, d):
-        lax = type("lax", (), {"__getattr__": lambda _, name: getattr(jax.lax, name),
-                               "while_loop": staticmethod(_fixed_trip_while(int(m.opt.iterations)))})()
-        view = type("jax", (), {"__getattr__": lambda _, name: getattr(jax, name), "lax": lax})()
-        with _SWAP:  # one trace at a time may see the view (the CLI compiles in a second thread)
-            if solver_module.jax is not jax:
-                raise RuntimeError("newton_loop='fixed': MJX's solver module does not call jax as expected")
-            solver_module.jax = view
-            try:
-                return fn(m, d)
-            finally:
-                solver_module.jax = jax
+        with solver_while_loop(_fixed_trip_while(int(m.opt.iterations))):
+            return fn(m, d)
 
     return jax.jit(traced)
 

@@ -682,15 +682,16 @@ class _SolverTrips:
     """While tracing inside it, every `jax.lax.while_loop` of MJX's constraint solver also reports each
     episode's Newton iteration count (its loop state's `solver_niter`) through a debug callback. MJX's solver
     keeps the count in its loop state but does not write it back to Data. Under vmap the callback runs once per
-    episode, so a vmapped physics step adds `batch` counts in order. A diagnostic: it swaps the name `jax` in
-    MJX's solver module for the duration of a trace, and `solver_trips` checks the number of counts it got."""
+    episode, so a vmapped physics step adds `batch` counts in order. A diagnostic (`envs.mjx_base.
+    solver_while_loop` swaps the loop for the duration of a trace); `solver_trips` checks the number of counts."""
 
     def __init__(self):
         self.counts: list[int] = []
 
     def __enter__(self):
         import jax
-        import mujoco.mjx._src.solver as solver_module
+
+        from envs.mjx_base import solver_while_loop
 
         counts = self.counts
 
@@ -699,16 +700,12 @@ class _SolverTrips:
             jax.debug.callback(lambda n: counts.append(int(n)), out.solver_niter)
             return out
 
-        lax = type("lax", (), {"__getattr__": lambda _, n: getattr(jax.lax, n),
-                               "while_loop": staticmethod(while_loop)})()
-        shim = type("jax", (), {"__getattr__": lambda _, n: getattr(jax, n), "lax": lax})()
-        self._module, self._saved = solver_module, solver_module.jax
-        solver_module.jax = shim
+        self._swap = solver_while_loop(while_loop)
+        self._swap.__enter__()
         return self
 
     def __exit__(self, *exc):
-        self._module.jax = self._saved
-        return False
+        return self._swap.__exit__(*exc)
 
 
 def solver_trips(robot, settings, batch: int, steps: int, patterns, repeats: int, log):
