@@ -54,6 +54,7 @@ reference the same way: the statistics of the engine that trains, not only of Mu
 from __future__ import annotations
 
 import argparse
+import contextlib
 import datetime
 import json
 import sys
@@ -678,34 +679,25 @@ def _actions(pattern: int, key, t, batch: int, nu: int):
     return jax.lax.switch(pattern, [lambda: u, lambda: jnp.sign(u), lambda: jnp.zeros_like(u), lambda: sine])
 
 
-class _SolverTrips:
-    """While tracing inside it, every `jax.lax.while_loop` of MJX's constraint solver also reports each
-    episode's Newton iteration count (its loop state's `solver_niter`) through a debug callback. MJX's solver
-    keeps the count in its loop state but does not write it back to Data. Under vmap the callback runs once per
-    episode, so a vmapped physics step adds `batch` counts in order. A diagnostic (`envs.mjx_base.
-    solver_while_loop` swaps the loop for the duration of a trace); `solver_trips` checks the number of counts."""
+@contextlib.contextmanager
+def _solver_trips():
+    """A list that, for the programs traced inside, receives each episode's Newton iteration count per solve (its
+    loop state's `solver_niter`, which MJX does not write back to Data) through a debug callback; under vmap the
+    callback runs once per episode, so a vmapped physics step adds `batch` counts in order. A diagnostic:
+    `envs.mjx_base.solver_while_loop` swaps MJX's loop while tracing; `solver_trips` checks the counts' number."""
+    import jax
 
-    def __init__(self):
-        self.counts: list[int] = []
+    from envs.mjx_base import solver_while_loop
 
-    def __enter__(self):
-        import jax
+    counts: list[int] = []
 
-        from envs.mjx_base import solver_while_loop
+    def while_loop(cond, body, init):
+        out = jax.lax.while_loop(cond, body, init)
+        jax.debug.callback(lambda n: counts.append(int(n)), out.solver_niter)
+        return out
 
-        counts = self.counts
-
-        def while_loop(cond, body, init):
-            out = jax.lax.while_loop(cond, body, init)
-            jax.debug.callback(lambda n: counts.append(int(n)), out.solver_niter)
-            return out
-
-        self._swap = solver_while_loop(while_loop)
-        self._swap.__enter__()
-        return self
-
-    def __exit__(self, *exc):
-        return self._swap.__exit__(*exc)
+    with solver_while_loop(while_loop):
+        yield counts
 
 
 def solver_trips(robot, settings, batch: int, steps: int, patterns, repeats: int, log):
@@ -759,18 +751,18 @@ def solver_trips(robot, settings, batch: int, steps: int, patterns, repeats: int
             # the env's MJX entry points are nested jits, cached once traced: clear them so that the counted
             # program traces the solver afresh inside the counter, and again so that no later program reuses it
             jax.clear_caches()
-            with _SolverTrips() as trips:
+            with _solver_trips() as counts:
                 counted = jax.jit(episode)
                 for p in patterns:
-                    trips.counts.clear()
+                    counts.clear()
                     jax.block_until_ready(counted(jax.random.PRNGKey(0), ACTION_PATTERNS.index(p)))
                     jax.effects_barrier()
                     # one count per episode for the reset's forward pass, then one per episode and physics step
                     want = batch * (1 + steps * env.n_frames)
-                    if len(trips.counts) != want:
-                        raise RuntimeError(f"--niter: the solver reported {len(trips.counts)} iteration counts, "
+                    if len(counts) != want:
+                        raise RuntimeError(f"--niter: the solver reported {len(counts)} iteration counts, "
                                            f"expected {want}: MJX's solver no longer runs as this counter assumes")
-                    per_pattern[p] = np.asarray(trips.counts[batch:]).reshape(steps * env.n_frames, batch)
+                    per_pattern[p] = np.asarray(counts[batch:]).reshape(steps * env.n_frames, batch)
             jax.clear_caches()
         for p in patterns:
             per = per_pattern[p]
