@@ -50,7 +50,6 @@ mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
 # count XLA knows and no host round trip. It costs the skipped trips' work where every episode of the batch
 # would have stopped early. MJX calls `jax.lax.while_loop` through its solver module's name `jax`; while a
 # fixed-loop function is traced, that name is a view of jax whose `lax.while_loop` is the fixed form.
-FIXED_LOOPS_TRACED = [0]  # Newton loops traced in the fixed form (checked by tests/test_envs_mjx.py)
 _SWAP = threading.RLock()
 
 
@@ -81,7 +80,6 @@ def _fixed_trip_while(trips: int):
         if not hasattr(init, "solver_niter"):
             raise RuntimeError("newton_loop='fixed': a while loop other than MJX's Newton loop was met; MJX's "
                                "solver no longer runs as envs/mjx_base.py assumes")
-        FIXED_LOOPS_TRACED[0] += 1
 
         def trip(_, ctx):
             go = cond(ctx)

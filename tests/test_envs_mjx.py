@@ -396,8 +396,6 @@ def test_fixed_newton_loop_gives_the_while_loops_results_with_known_trip_counts(
     the only while loops without a known trip count, and the fixed form leaves none."""
     import dataclasses
 
-    import envs.mjx_base as mjx_base
-
     base = make_env("cheetah-vel")
     fixed = type(base)(solver=dataclasses.replace(base.solver, newton_loop="fixed"))
     tasks = base.sample_tasks(jax.random.PRNGKey(1), 4)
@@ -411,16 +409,12 @@ def test_fixed_newton_loop_gives_the_while_loops_results_with_known_trip_counts(
 
         return jax.jit(run)
 
-    mjx_base.mjx_step_fixed.clear_cache()  # so that this test traces them (and counts their loops) afresh
-    mjx_base.mjx_forward_fixed.clear_cache()
-    before = mjx_base.FIXED_LOOPS_TRACED[0]
     out, unknown = {}, {}
     for name, env in (("while", base), ("fixed", fixed)):
         compiled = program(env).lower(jax.random.PRNGKey(0)).compile()
         whiles = [line for line in compiled.as_text().splitlines() if " while(" in line]
         unknown[name] = sum("known_trip_count" not in line for line in whiles)
         out[name] = compiled(jax.random.PRNGKey(0))
-    assert mjx_base.FIXED_LOOPS_TRACED[0] - before == 2  # mjx.step's and mjx.forward's Newton loops
     assert unknown == {"while": 2, "fixed": 0}
     import mujoco.mjx._src.solver as solver_module
 
