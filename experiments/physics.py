@@ -928,6 +928,18 @@ def write_rows(path: str, argv, rows, **extra) -> None:
                    "date": datetime.date.today().isoformat(), **extra, "rows": rows}, f, indent=1)
 
 
+def timed_rows(out: str, argv, rows) -> int:
+    """For the timing modes (--cost, --niter): print the machine, versions and commit, and write them with the
+    rows to `out` if it is set."""
+    from experiments.speed import git_commit, machine, versions
+
+    meta = {"machine": machine(), "versions": versions(), "commit": git_commit()}
+    print(meta)
+    if out:
+        write_rows(out, argv, rows, **meta)
+    return 0
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(prog="python -m experiments.physics", description=__doc__.split("\n\n")[0])
     p.add_argument("--robots", default=",".join(ROBOTS), help=f"comma-separated, of {', '.join(ROBOTS)}")
@@ -1018,8 +1030,6 @@ def main(argv=None) -> int:
             write_rows(args.out, argv, rows)
         return 0
     if args.niter:
-        from experiments.speed import git_commit, machine, versions
-
         patterns = [a for a in args.actions.split(",") if a]
         bad = [a for a in patterns if a not in ACTION_PATTERNS]
         if bad or not patterns:
@@ -1033,14 +1043,8 @@ def main(argv=None) -> int:
             settings = args.settings.split(";") if args.settings else ["default"]  # the robot's own
             rows += solver_trips(robot, settings, args.batch, args.steps, patterns, args.repeats, log)
         print(trips_table(rows))
-        meta = dict(machine=machine(), versions=versions(), commit=git_commit())
-        print(meta)
-        if args.out:
-            write_rows(args.out, argv, rows, **meta)
-        return 0
+        return timed_rows(args.out, argv, rows)
     if args.cost:
-        from experiments.speed import git_commit, machine, versions
-
         for robot in robots:
             its = resolved(env_class(ROBOTS[robot][0]), parse_setting("ref")[1])[0]
             settings = args.settings.split(";") if args.settings else cost_settings(its)
@@ -1049,11 +1053,7 @@ def main(argv=None) -> int:
         for r in rows:
             print(f"| {r['robot']} | {r['env']} | {r['setting']} ({r['iterations']}, {r['ls_iterations']}"
                   f"{'' if r['eulerdamp'] else ', no Euler damping'}) | {r['ms_per_step']:.2f} |")
-        meta = dict(machine=machine(), versions=versions(), commit=git_commit())
-        print(meta)
-        if args.out:
-            write_rows(args.out, argv, rows, **meta)
-        return 0
+        return timed_rows(args.out, argv, rows)
     mjx = [s for s in args.mjx.split(";") if s]
     if grid(robots[0])[0] != "ref":
         p.error("--settings: every row is compared with the native reference, so 'ref' comes first")
