@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib
 
 from envs.base import MetaEnv
@@ -42,5 +43,20 @@ def env_class(name: str) -> type[MetaEnv]:
     return getattr(importlib.import_module(module), cls)
 
 
-def make_env(name: str) -> MetaEnv:
-    return env_class(name)()
+NEWTON_LOOPS = ("while", "fixed")
+
+
+def make_env(name: str, newton_loop: str = "while") -> MetaEnv:
+    """The environment of that name. newton_loop (config field `newton_loop`): the form of MJX's Newton loop,
+    `while` (MJX's own, the default) or `fixed` (a loop of the solver's `iterations` trips with the same results;
+    envs/mjx_base.py), for the MuJoCo environments only."""
+    cls = env_class(name)
+    if newton_loop not in NEWTON_LOOPS:
+        raise ValueError(f"newton_loop: expected one of {', '.join(NEWTON_LOOPS)}, got {newton_loop!r}")
+    if newton_loop == "while":
+        return cls()
+    solver = getattr(cls, "default_solver", None)
+    if solver is None:
+        raise ValueError(f"newton_loop: {name} has no MuJoCo constraint solver (it is pure JAX); "
+                         "newton_loop=fixed applies to the MuJoCo environments only, leave it while")
+    return cls(solver=dataclasses.replace(solver, newton_loop=newton_loop))

@@ -113,11 +113,11 @@ def _seeds(where: str, seeds) -> list[int]:
 
 
 @functools.cache
-def _env(name: str):
+def _env(name: str, newton_loop: str = "while"):
     """The environment of that name, built once per process (an MJX model takes seconds to load)."""
     from envs.registry import make_env
 
-    return make_env(name)
+    return make_env(name, newton_loop)
 
 
 def _group(raw: dict, defaults: dict, schedules: dict, index: int) -> Group:
@@ -153,6 +153,8 @@ def _group(raw: dict, defaults: dict, schedules: dict, index: int) -> Group:
                 raise ConfigError(f"{field}: set it as the group's {field} key, not an override")
         typed = {k: coerce_value(k, v) for k, v in cli.items()}
         cfg = make_config(g["env"], g["algo"], g["preset"], typed, episode_length=env.episode_length)
+        if cfg.newton_loop != "while":
+            env = _env(g["env"], cfg.newton_loop)
         validate(cfg, env)
         for field, values in sweep.items():
             if field not in TRACED_FIELDS:

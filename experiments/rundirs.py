@@ -27,6 +27,9 @@ class ReportError(ValueError):
 
 # Fields that change what a run saves, not what it learns: runs that differ only in them still merge.
 NOT_COMPARED = ("checkpoint_every", "max_to_keep")
+# Config fields added after runs were recorded, with the value the earlier code ran: a config.json without the
+# field reads as having that value, so old and new runs still compare.
+ADDED_FIELDS = {"newton_loop": "while"}
 
 # Per-run scalars computed from the metrics rows: final performance of each key that the rows carry.
 ROW_METRICS = ("adapt_return", "adapt_return_chain", "success_rate")
@@ -133,7 +136,7 @@ def _row_scalars(rows: list[dict]) -> dict[str, float]:
 
 def _runs(run_dir: str, record: dict, rows: list[dict]) -> list[Run]:
     # A tied sweep (`--sweep beta_g,beta_l=...`) is recorded under the key "beta_g,beta_l": each field is swept.
-    config = record["config"]
+    config = dict(ADDED_FIELDS, **record["config"])
     swept_fields = sorted({f for key in record.get("sweep", {}) for f in key.split(",")})
     by_run: dict[tuple, list[dict]] = {}
     for row in rows:

@@ -1052,6 +1052,8 @@ def config_from(args):
     env = make_env(args.env)
     cfg = make_config(env.name, args.algo, args.preset, parse_overrides(args.sets, None),
                       episode_length=env.episode_length)
+    if cfg.newton_loop != "while":
+        env = make_env(args.env, cfg.newton_loop)
     validate(cfg, env)
     return env, cfg
 

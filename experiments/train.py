@@ -320,7 +320,7 @@ def list_fields(args) -> int:
     return 0
 
 
-def _make_env(name: str):
+def _make_env(name: str, newton_loop: str = "while"):
     import contextlib
 
     from envs.registry import make_env
@@ -329,7 +329,7 @@ def _make_env(name: str):
         # mujoco.mjx prints its optional backends' import failures ("Failed to import warp") to stdout, which
         # --print-config and --list-fields keep for their output.
         with contextlib.redirect_stdout(sys.stderr):
-            return make_env(name)
+            return make_env(name, newton_loop)
     except ValueError as e:
         raise ConfigError(str(e)) from None
 
@@ -392,6 +392,8 @@ def setup(args):
                               episode_length=env.episode_length)
             specs = make_specs(parse_seeds(seeds_text), sweep)
         check_sweep(cfg, overrides, sweep)
+    if cfg.newton_loop != "while":  # the env was built before the config named its Newton loop
+        env = _make_env(cfg.env, cfg.newton_loop)
     from globex_jax.run import resolve_devices
 
     devices = resolve_devices(args.devices)

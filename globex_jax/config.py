@@ -28,6 +28,7 @@ MI_NEGATIVES = ("all_pairs", "other_tasks")
 EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
 COMPUTE_DTYPES = ("float32", "bfloat16")
+NEWTON_LOOPS = ("while", "fixed")  # envs.registry.NEWTON_LOOPS
 
 TRACED_FIELDS = (
     "beta_g",
@@ -155,6 +156,9 @@ class Config:
     # GLOBEX's MLP encoders applied together: q_g, q_l and q_l's prior on the context rows as one vmap over their
     # stacked parameters, and q_l on the RL rows' two contexts as one apply; the same parameters and function
     paired_encoders: bool = False
+    # the MuJoCo envs' Newton loop: while (MJX's own) or fixed (a loop of the solver's iterations trips with
+    # the same results; envs/mjx_base.py); the environment is built with it (envs.registry.make_env)
+    newton_loop: str = "while"
     # test-only fault injection: poison this loss with NaN at this epoch (-1 = never)
     debug_nan_epoch: int = -1
     debug_nan_loss: str = "q"
@@ -500,7 +504,7 @@ def validate(cfg: Config, env: Any) -> None:
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS,
         mi_negatives=MI_NEGATIVES, eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS,
-        compute_dtype=COMPUTE_DTYPES, encoder=ENCODERS, oracle=ORACLES,
+        compute_dtype=COMPUTE_DTYPES, encoder=ENCODERS, oracle=ORACLES, newton_loop=NEWTON_LOOPS,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
@@ -514,6 +518,14 @@ def validate(cfg: Config, env: Any) -> None:
         bad("use_next_obs_in_context", f"expected true or false, got {cfg.use_next_obs_in_context!r}")
     if cfg.env != env.name:
         bad("env", f"config names {cfg.env!r} but the environment is {env.name!r}")
+    solver = getattr(env, "solver", None)
+    if solver is None and cfg.newton_loop != "while":
+        bad("newton_loop", f"{cfg.env} has no MuJoCo constraint solver (it is pure JAX); newton_loop=fixed "
+                           "applies to the MuJoCo environments only, leave it while")
+    if solver is not None and (solver.newton_loop or "while") != cfg.newton_loop:
+        bad("newton_loop", f"the config asks for {cfg.newton_loop!r} but the environment was built with "
+                           f"{solver.newton_loop or 'while'!r}; build it with envs.registry.make_env({cfg.env!r}, "
+                           f"newton_loop={cfg.newton_loop!r})")
     if getattr(env, "fixed_tasks", False):
         n = 2
         if cfg.num_train_tasks != n or cfg.num_test_tasks != n:
@@ -709,6 +721,11 @@ FIELD_DOCS: dict[str, str] = {
                        "rows as one vmapped network over their stacked parameters, and q_l on the RL rows' two "
                        "contexts as one apply, for fewer and larger matmuls; the same parameters and function; "
                        "false (the default) = each apply on its own; GLOBEX with local_encoder=mlp",
+    "newton_loop": "speed only: the form of MJX's Newton (constraint solver) loop in the MuJoCo environments: "
+                   "while (MJX's own while loop, the default) or fixed (a loop of the solver's `iterations` trips "
+                   "that applies each trip where the while loop's condition holds: the same results, a trip "
+                   "count known to XLA, so a GPU needs no host round trip per trip); the point robots have no "
+                   "solver and take only while",
     "debug_nan_epoch": "tests only: poison a loss with NaN at this 0-based epoch (-1: never)",
     "debug_nan_loss": "tests only: the loss that debug_nan_epoch poisons",
     "kl_lambda": "MetaCURE: weight of its encoder's KL to N(0, I) (kl_lambda)",

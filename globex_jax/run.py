@@ -204,7 +204,7 @@ class Experiment:
         """sweep: the sweep the specs were made from (`parse_sweep`'s form, tied fields grouped); by default
         each swept field of the specs on its own. devices: local devices the runs are sharded over
         (`resolve_devices`); it must divide the number of runs."""
-        self.env = env if env is not None else make_env(cfg.env)
+        self.env = env if env is not None else make_env(cfg.env, cfg.newton_loop)
         self.sweep = sweep if sweep is not None else {
             k: list(dict.fromkeys(dict(s.swept)[k] for s in specs)) for k, _ in specs[0].swept}
         validate(cfg, self.env)

@@ -75,7 +75,7 @@ def tiny():
 # Two workers, one per core: their compiles overlap the rest of the suite and each other.
 SMOKE_SPLIT = (
     ("humanoid-dir", "walker-rand-params", "cheetah-vel", "cheetah-vel-sparse"),
-    ("ant-dir", "hopper-rand-params", "cheetah-dir"),
+    ("ant-dir", "hopper-rand-params", "cheetah-dir", "cheetah-dir:fixed"),  # ENV:fixed: newton_loop=fixed
 )
 SMOKE_ENVS = tuple(name for group in SMOKE_SPLIT for name in group)
 

@@ -28,9 +28,12 @@ GRAD_STEPS = 2
 
 
 def one_epoch(name: str) -> dict:
-    env = make_env(name)
-    cfg = make_config(name, "globex", "tiny", dict(epochs=1, grad_steps_per_epoch=GRAD_STEPS),
-                      episode_length=env.episode_length)
+    """name: an env, or ENV:fixed for that env with the config field newton_loop=fixed."""
+    name, _, newton_loop = name.partition(":")
+    newton_loop = newton_loop or "while"
+    env = make_env(name, newton_loop)
+    cfg = make_config(name, "globex", "tiny", dict(epochs=1, grad_steps_per_epoch=GRAD_STEPS,
+                                                   newton_loop=newton_loop), episode_length=env.episode_length)
     exp = Experiment(cfg, [RunSpec(seed=0)], env=env)
     states = exp.init_state()
     states, metrics = exp.epoch(states, 0)

@@ -623,3 +623,30 @@ def test_parity_x64(x64_results, name):
 
 if __name__ == "__main__":
     _x64_main(sys.argv[1:])
+
+
+def test_newton_loop_config_field_builds_the_env_with_it_and_refuses_what_it_cannot_do():
+    """`newton_loop` (config field): experiments.train builds the MuJoCo env with that Newton loop; validation
+    refuses an env built with the other form, a pure-JAX env with `fixed`, and an unknown form, naming the field."""
+    from experiments.train import build_parser, setup
+    from globex_jax.config import ConfigError, make_config, validate
+
+    exp, _, _ = setup(build_parser().parse_args(
+        ["--env", "cheetah-vel", "--preset", "tiny", "--set", "newton_loop=fixed", "--out", "unused"]))
+    assert exp.env.solver.newton_loop == "fixed" and exp.env.solver.iterations == exp.env.default_solver.iterations
+    exp, _, _ = setup(build_parser().parse_args(["--env", "cheetah-vel", "--preset", "tiny", "--out", "unused"]))
+    assert exp.env.solver.newton_loop is None  # MJX's own while loop
+    fixed = make_config("cheetah-vel", "globex", "tiny", {"newton_loop": "fixed"})
+    with pytest.raises(ConfigError, match=r"newton_loop: the config asks for 'fixed' but the environment was "
+                                          r"built with 'while'"):
+        validate(fixed, exp.env)
+    with pytest.raises(ConfigError, match="newton_loop: got 'scan'; allowed: while, fixed"):
+        validate(make_config("cheetah-vel", "globex", "tiny", {"newton_loop": "scan"}), exp.env)
+    from envs.point_robot import PointRobot
+
+    with pytest.raises(ConfigError, match="newton_loop: point-robot has no MuJoCo constraint solver"):
+        validate(make_config("point-robot", "globex", "tiny", {"newton_loop": "fixed"}), PointRobot())
+    with pytest.raises(ValueError, match="newton_loop: point-robot has no MuJoCo constraint solver"):
+        make_env("point-robot", "fixed")
+    with pytest.raises(ValueError, match="newton_loop: expected one of while, fixed, got 'scan'"):
+        make_env("cheetah-vel", "scan")

@@ -269,6 +269,15 @@ def test_a_merge_of_different_configs_is_refused_naming_the_field(tiny_runs, tmp
     # checkpoint_every changes what is saved, not what is learned: those runs still merge.
     third = copy_run(whole, str(tmp_path / "c"), seeds={1}, config={"checkpoint_every": 7})
     assert run_report([part0, third], tmp_path / "out2") == 0
+    # A config.json from before a field was added (rundirs.ADDED_FIELDS) reads as the value its code ran.
+    old = copy_run(whole, str(tmp_path / "d"), seeds={1})
+    record = json.load(open(os.path.join(old, "config.json")))
+    assert record["config"].pop("newton_loop") == "while"
+    json.dump(record, open(os.path.join(old, "config.json"), "w"))
+    assert run_report([part0, old], tmp_path / "out3") == 0
+    fixed = copy_run(whole, str(tmp_path / "e"), seeds={1}, config={"newton_loop": "fixed"})
+    assert run_report([part0, fixed], tmp_path / "out4") == 2
+    assert capsys.readouterr().err.startswith("error: newton_loop: ")
 
 
 def test_different_commits_are_refused_unless_allowed(tiny_runs, tmp_path, capsys):

@@ -48,4 +48,14 @@ def test_every_registered_mjx_env_is_smoke_trained():
     mjx_envs = {name for name in env_names() if issubclass(env_class(name), MjxEnv)}
     # MetaWorld's envs train one epoch through the CLI in tests/test_metaworld.py, beside their parity tests
     assert CLI_ENV in METAWORLD_NAMES and not set(SMOKE_ENVS) & set(METAWORLD_NAMES)
-    assert sorted(set(SMOKE_ENVS) | set(METAWORLD_NAMES)) == sorted(mjx_envs)
+    assert sorted({n.partition(":")[0] for n in SMOKE_ENVS} | set(METAWORLD_NAMES)) == sorted(mjx_envs)
+
+
+def test_fixed_newton_loop_trains_the_same_epoch(smoke_results):
+    """newton_loop=fixed (config field) runs MJX's Newton loop as a loop of a known trip count with the while
+    loop's results (envs/mjx_base.py): the whole tiny epoch's metrics row is the while loop's, value for value."""
+    fixed, plain = smoke_results["cheetah-dir:fixed"], smoke_results["cheetah-dir"]
+    assert "error" not in fixed and "error" not in plain, fixed.get("error") or plain.get("error")
+    assert sorted(fixed["row"]) == sorted(plain["row"])
+    different = {k: (fixed["row"][k], plain["row"][k]) for k in plain["row"] if fixed["row"][k] != plain["row"][k]}
+    assert not different, different
