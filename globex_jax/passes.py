@@ -44,7 +44,7 @@ from envs.base import num_tasks, take_task
 from globex_jax import replay
 from globex_jax.distributions import product_of_gaussians
 from globex_jax.replay import empty_buffer, transition_context
-from globex_jax.rollout import Agent, episode_fn
+from globex_jax.rollout import Agent, batched_as, episode_fn
 
 
 @struct.dataclass
@@ -176,8 +176,9 @@ def make_passes(agent: Agent, tasks_per_epoch: int, prior_slots: int, posterior_
             return (new_prior, new_explored, new_valid), (eps, mu, var)
 
         W = agent.nets.hidden_size
-        none = (empty_buffer(D, P * H, O, A, C, W).data, empty_buffer(T, E * H, O, A, C, W).data,
-                jnp.zeros((T, E * H)))
+        # tied to the runs' key, so that under the vmap over runs the scan's body is batched once (batched_as)
+        none = batched_as((empty_buffer(D, P * H, O, A, C, W).data, empty_buffer(T, E * H, O, A, C, W).data,
+                           jnp.zeros((T, E * H))), k_collect)
         xs = (jnp.arange(2), coll_keys[:, :, :, 0], ep_keys, {k: jnp.asarray(v) for k, v in lay.items()})
         _, (eps, mus, vars_) = jax.lax.scan(run_pass, none, xs)
         collected = Collected(

@@ -118,6 +118,18 @@ def make_episode_fn(agent: Agent, deterministic: bool, auto_reset: bool):
                                                             auto_reset)
 
 
+def batched_as(tree, key):
+    """`tree`, value for value, made to depend on `key` at trace time. Under vmap a leaf that is the same for every
+    batch member (a constant, or a field of the reset state that no key or task reaches) is then batched from the
+    start. `lax.scan`'s batching rule batches its body once more whenever a carry that starts unbatched comes out
+    batched, and the episode body holds the whole physics step, so a carry batched from the start halves that
+    part of tracing under each vmap (the episodes', the runs'). A select with a predicate that is always false
+    changes no bit (XLA folds it)."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    never = (data.reshape(-1)[0] & 0) != 0
+    return jax.tree.map(lambda x: jnp.where(never, x, x), tree)
+
+
 def episode_fn(agent: Agent):
     """episode(params, task, key, zg_mu [L], zg_var [L], deterministic, auto_reset) -> Episode, one unbatched task.
 
@@ -134,7 +146,7 @@ def episode_fn(agent: Agent):
         state0 = env.reset(k_reset, task)
         zg0 = agent.global_input(k_zg, zg_mu, zg_var)
         h0, zl0 = agent.local_start(params, k_zl)
-        carry0 = (
+        carry0 = batched_as((
             state0,
             zg0,
             zl0,
@@ -143,7 +155,7 @@ def episode_fn(agent: Agent):
             jnp.ones(()),
             jnp.zeros((), bool),
             key,
-        )
+        ), key)
 
         def step(carry, _):
             state, zg, zl, h, prev_ctx, is_first, done, key = carry

@@ -249,3 +249,36 @@ def test_vmapped_epoch_chooses_the_rollout_by_a_real_cond(eval_every):
         assert rollouts == [] and _scans(jaxpr, H) == 1
     else:  # a real cond: a cond on a batched predicate would have become a select of both branches
         assert rollouts == [(1, 1)] and _scans(jaxpr, H) == 2
+
+
+def _scan_eqns(jaxpr, length):
+    """The scan equations of that length in a jaxpr, nested ones included."""
+    for eqn in jaxpr.eqns:
+        if eqn.primitive.name == "scan" and eqn.params["length"] == length:
+            yield eqn
+        for sub in _inner_jaxprs(eqn):
+            yield from _scan_eqns(sub, length)
+
+
+def test_batched_as_changes_no_value_and_the_vmapped_episodes_carry_starts_batched(tiny):
+    """rollout.batched_as ties a tree to a key at trace time: every bit stays (-0.0, NaN, ints, bools), and under
+    vmap its constant leaves come out batched. The episode's scan carry is tied so, so that the scan's batching
+    rule finds it batched on entry (no second batching of the body) under the vmap over episodes."""
+    from globex_jax.rollout import batched_as
+
+    tree = dict(f=jnp.array([-0.0, jnp.nan, 1.5, -jnp.inf]), i=jnp.arange(3, dtype=jnp.int32), b=jnp.array([True, False]))
+    keys = jax.random.split(jax.random.PRNGKey(0), 4)
+    same = jax.jit(batched_as)(tree, keys[0])
+    for name in tree:
+        assert np.asarray(same[name]).tobytes() == np.asarray(tree[name]).tobytes(), name
+    jaxpr = jax.make_jaxpr(jax.vmap(lambda k: batched_as(tree, k)))(keys)
+    assert all(v.aval.shape[0] == 4 for v in jaxpr.jaxpr.outvars)  # batched, not broadcast afterwards
+
+    episode = make_episode_fn(tiny.trainer.agent, deterministic=False, auto_reset=True)
+    L = tiny.cfg.latent_dim
+    vmapped = jax.vmap(lambda k: episode(tiny.state.params, take_task(tiny.train_tasks, 0), k, jnp.zeros(L),
+                                         jnp.ones(L)))
+    (scan,) = _scan_eqns(jax.make_jaxpr(vmapped)(keys).jaxpr, tiny.env.episode_length)
+    n_consts, n_carry = scan.params["num_consts"], scan.params["num_carry"]
+    carry_in = scan.invars[n_consts:n_consts + n_carry]
+    assert carry_in and all(v.aval.shape[:1] == (4,) for v in carry_in), [v.aval for v in carry_in]
