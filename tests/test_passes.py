@@ -266,11 +266,12 @@ def test_batched_as_changes_no_value_and_the_vmapped_episodes_carry_starts_batch
     rule finds it batched on entry (no second batching of the body) under the vmap over episodes."""
     from globex_jax.rollout import batched_as
 
-    tree = dict(f=jnp.array([-0.0, jnp.nan, 1.5, -jnp.inf]), i=jnp.arange(3, dtype=jnp.int32), b=jnp.array([True, False]))
+    tree = {"f": jnp.array([-0.0, jnp.nan, 1.5, -jnp.inf]), "i": jnp.arange(3, dtype=jnp.int32),
+            "b": jnp.array([True, False])}
     keys = jax.random.split(jax.random.PRNGKey(0), 4)
     same = jax.jit(batched_as)(tree, keys[0])
-    for name in tree:
-        assert np.asarray(same[name]).tobytes() == np.asarray(tree[name]).tobytes(), name
+    for name, value in tree.items():
+        assert np.asarray(same[name]).tobytes() == np.asarray(value).tobytes(), name
     jaxpr = jax.make_jaxpr(jax.vmap(lambda k: batched_as(tree, k)))(keys)
     assert all(v.aval.shape[0] == 4 for v in jaxpr.jaxpr.outvars)  # batched, not broadcast afterwards
 
