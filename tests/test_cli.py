@@ -291,6 +291,7 @@ def test_resume_of_a_bad_run_directory_is_a_clear_error(case, expect, saved_run,
     assert code == 2 and len(err.splitlines()) == 1 and expect in err
 
 
+@pytest.mark.slow  # two CLI processes, one compiling into an empty cache: about 30 s
 def test_the_cli_fills_its_persistent_compilation_cache(tmp_path):
     """A run stores its compiled programs in --compile-cache, so a rerun or a resume does not compile again.
     A process of its own: JAX fixes the cache directory at its first compile, which in this process is long past."""

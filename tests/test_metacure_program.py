@@ -154,6 +154,7 @@ def test_list_fields_marks_the_fields_each_family_ignores(capsys):
     assert rows["kl_lambda"] == "traced, unused by globex" and rows["encoder"] == "static, unused by globex"
 
 
+@pytest.mark.slow  # MetaCURE's own program compiled for it: about 30 s; GLOBEX's NaN guard stays in the fast tier
 def test_nan_guard_names_the_poisoned_exploration_loss():
     """The core's NaN guard over the family's own losses: a NaN in pi_e's critic loss at epoch 0 stops the run
     there, naming the loss."""

@@ -391,6 +391,7 @@ def test_staging_is_chosen_by_the_backend_and_the_device_memory_left():
         Checkpoints("/nonexistent/never-made", 2, "disk")
 
 
+@pytest.mark.slow  # a third run of the schedule: about 20 s; host staging's stop and resume stay in the fast tier
 def test_device_staging_stops_and_resumes_to_the_straight_run(straight, tmp_path, capsys):
     """The checkpoints staged through a device copy restore to the same run, bit for bit."""
     out = tmp_path / "run"

@@ -190,6 +190,7 @@ def test_hlo_op_names_reads_metadata():
     assert speed.hlo_op_names(text) == {"fusion.2": "jit(f)/add", "dot.1": "jit(f)/dot_general"}
 
 
+@pytest.mark.slow  # the profile tool compiles and traces the train phase: about 25 s
 def test_profile_of_the_train_phase_runs_on_cpu(tmp_path, capsys):
     """End to end on the tiny point robot: a trace is written and its kernels are tabulated."""
     assert speed.main(["profile", "--env", "point-robot", "--preset", "tiny", "--set", "grad_steps_per_epoch=4",
