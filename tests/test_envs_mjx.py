@@ -650,3 +650,7 @@ def test_newton_loop_config_field_builds_the_env_with_it_and_refuses_what_it_can
         make_env("point-robot", "fixed")
     with pytest.raises(ValueError, match="newton_loop: expected one of while, fixed, got 'scan'"):
         make_env("cheetah-vel", "scan")
+    from envs.registry import NEWTON_LOOPS
+    from globex_jax.config import NEWTON_LOOPS as CONFIG_NEWTON_LOOPS
+
+    assert CONFIG_NEWTON_LOOPS == NEWTON_LOOPS  # the config's choices are the registry's (kept apart: layering)
