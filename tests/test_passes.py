@@ -102,7 +102,7 @@ def _close(a, b, what):
 
 @pytest.mark.parametrize("algo,env_cls,steps", [
     ("globex", StopAtSeven, (40, 20)),  # episodes end every 7 steps: collection resets, evaluation masks
-    ("pearl", None, (20, 40)),
+    pytest.param("pearl", None, (20, 40), marks=pytest.mark.slow),  # PEARL's variant: about 15 s, slow tier
 ])
 def test_fused_rollout_parts_match_evaluation_and_collection_alone(algo, env_cls, steps):
     from envs.registry import make_env

@@ -478,6 +478,7 @@ def _row(out: str, seeds: int = 1) -> dict[str, str]:
     return dict(zip(header, (c.strip() for c in row.strip("|").split("|"))))
 
 
+@pytest.mark.slow  # compiles the trainer tool's phases and ceilings: about 25 s
 def test_trainer_tool_reports_each_phase_against_its_roofline(monkeypatch, capsys):
     """Point robot, tiny, bfloat16: the ceilings are measured at the run's compute dtype, and the row has the
     train step's HBM bytes (XLA's and the HLO count), GB/s and % of --hbm-gbs, and the rollout's ms per
