@@ -700,8 +700,9 @@ FIELD_DOCS: dict[str, str] = {
     "max_to_keep": "checkpoints kept in the run directory",
     "matmul_precision": "float32 matmul precision: highest (full float32, the default), high (TF32 on GPUs) or "
                         "default",
-    "compute_dtype": "dtype of activations and matmul inputs: float32 (the default) or bfloat16; parameters and "
-                     "optimiser states stay float32",
+    "compute_dtype": "dtype of activations and matmul inputs: float32 (the default) or bfloat16; parameters, "
+                     "optimiser states and each network's output layer (accumulated in float32, not rounded) stay "
+                     "float32",
     "pad_hidden_to": "speed only: round every MLP, policy and critic hidden width up to a multiple of this (e.g. "
                      "8: 300 -> 304), the extra units held at exactly zero, so the function learnt is the same; "
                      "0 (the default) = off; GLOBEX and PEARL (not the GRU encoder)",

@@ -4,7 +4,9 @@ Every module works on any leading batch shape: inputs are [..., features].
 
 `dtype` is the compute dtype (config field `compute_dtype`): the dtype of the activations and of the matmul
 inputs. Parameters are float32 whatever it is (flax's `param_dtype`), so the optimiser's states and updates stay
-float32, and every module returns float32, so the losses are computed in float32.
+float32, and every module returns float32, so the losses are computed in float32. Below float32 each module's
+output layer (HeadDense) accumulates and returns its product in float32, with the float32 bias, so an output (a
+Q value, a policy mean, an embedding's mean and variance, a prediction) is not rounded to the compute dtype.
 
 `pad_to` (config field `pad_hidden_to`; 0 = off) rounds every hidden width of the MLPs, the policy and the
 critics up to a multiple of it, e.g. 300 -> 304 (bfloat16 rows of 16-byte multiples) or 320. The extra units are
@@ -113,11 +115,75 @@ class GemmDense(nn.Module):
         return gemm_dense(inputs, kernel, bias)
 
 
-def dense(features: int, kernel_init, dtype, gemm: bool, index: int):
-    """The index-th dense layer of a module: GemmDense (gemm) or nn.Dense, named as flax names the index-th
-    nn.Dense (Dense_<index>), so either gives the same parameter tree."""
-    cls = GemmDense if gemm else nn.Dense
-    return cls(features, kernel_init=kernel_init, bias_init=zeros, dtype=dtype, name=f"Dense_{index}")
+# ---- output layers below float32: the product accumulated and returned in float32 ---------------------------
+
+def _gemm_head_fwd(x, kernel, bias):
+    n = kernel.shape[1]
+    y = _dot(x, _thin(kernel.astype(x.dtype)), (x.ndim - 1, 0), jnp.float32)[..., :n]
+    return y + bias, (x, kernel)
+
+
+def _gemm_head_bwd(res, dy):
+    x, kernel = res
+    k, n = kernel.shape
+    dt = x.dtype
+    x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K] compute dtype, [R, max(N, 8)] float32
+    dx = _dot(dy.astype(dt), kernel.astype(dt), (dy.ndim - 1, 1))  # [..., K], the compute dtype
+    dkernel = _dot(x2, dy2.astype(dt), (0, 0), jnp.float32)[:, :n]  # [K, N] float32
+    dbias = column_sums(dy2)[:n]  # float32
+    return dx, dkernel, dbias
+
+
+@jax.custom_vjp
+def gemm_head(x, kernel, bias):
+    """x [..., K] (the compute dtype) @ kernel [K, N] (float32, multiplied in x's dtype) + bias [N] (float32),
+    accumulated and returned in float32; the backward pass's sums over the rows of x are GEMMs, as
+    gemm_dense's, accumulated in float32."""
+    return _gemm_head_fwd(x, kernel, bias)[0]
+
+
+gemm_head.defvjp(_gemm_head_fwd, _gemm_head_bwd)
+
+
+class HeadDense(nn.Module):
+    """An output layer at a compute dtype below float32 (bfloat16): nn.Dense's parameters ("kernel" [in, out],
+    then "bias" [out], float32, the same initialiser calls), the inputs and the kernel multiplied in `dtype`, the
+    product accumulated in float32 and the float32 bias added to it: [..., in] -> [..., out] float32, unrounded.
+
+    Rounding an output to bfloat16 would quantise it to 8 significant bits: a critic's Q of about 300 to steps of
+    2, coarser than the TD errors it is fitted to. The fused critics' kernels (kernels.fused_mlp) return their
+    output so too. gemm: the backward pass's row sums as GEMMs (gemm_head), as GemmDense's."""
+
+    features: int
+    dtype: Any
+    gemm: bool = False
+    kernel_init: nn.initializers.Initializer = default_kernel_init
+    bias_init: nn.initializers.Initializer = zeros
+
+    @nn.compact
+    def __call__(self, inputs):
+        shape = (jnp.shape(inputs)[-1], self.features)
+        kernel = self.param("kernel", self.kernel_init, shape, jnp.float32)
+        bias = self.param("bias", self.bias_init, (self.features,), jnp.float32)
+        x = jnp.asarray(inputs, self.dtype)
+        if self.gemm:
+            return gemm_head(x, kernel, bias)
+        return _dot(x, kernel.astype(self.dtype), (x.ndim - 1, 0), jnp.float32) + bias
+
+
+def layer_cls(dtype, gemm: bool, head: bool = False):
+    """The class of a dense layer: GemmDense (gemm) or nn.Dense; an output layer (head) at a compute dtype below
+    float32 is a HeadDense, whose output is not rounded to that dtype. At float32 a head is the plain layer."""
+    if head and jnp.dtype(dtype) != jnp.float32:
+        return lambda *a, **k: HeadDense(*a, gemm=gemm, **k)
+    return GemmDense if gemm else nn.Dense
+
+
+def dense(features: int, kernel_init, dtype, gemm: bool, index: int, head: bool = False):
+    """The index-th dense layer of a module (an output layer: head), named as flax names the index-th nn.Dense
+    (Dense_<index>), so every class gives the same parameter tree."""
+    return layer_cls(dtype, gemm, head)(features, kernel_init=kernel_init, bias_init=zeros, dtype=dtype,
+                                        name=f"Dense_{index}")
 
 
 # ---- the modules -------------------------------------------------------------------------------------------
@@ -151,7 +217,7 @@ def dense_stack(x, hidden, kernel_init, dtype, pad_to, gemm=False):
 def dense_out(x, width, fan_in, kernel_init, dtype, pad_to, gemm, index):
     """An output layer of `width` units (Dense_<index>) on (possibly padded) inputs of real width fan_in."""
     init = padded_init(kernel_init, fan_in, width) if pad_to else kernel_init
-    return dense(width, init, dtype, gemm, index)(x).astype(jnp.float32)
+    return dense(width, init, dtype, gemm, index, head=True)(x).astype(jnp.float32)
 
 
 class MLP(nn.Module):
@@ -206,13 +272,13 @@ class GRUEncoder(nn.Module):
     gemm: bool = False  # GemmDense for the trunk and head (the cell stays flax's)
 
     def setup(self):
-        def layer(w):  # named by the attribute it is set to (trunk_<i>, out)
-            return (GemmDense if self.gemm else nn.Dense)(w, kernel_init=xavier_normal, bias_init=zeros,
-                                                           dtype=self.dtype)
+        def layer(w, head=False):  # named by the attribute it is set to (trunk_<i>, out)
+            return layer_cls(self.dtype, self.gemm, head)(w, kernel_init=xavier_normal, bias_init=zeros,
+                                                          dtype=self.dtype)
 
         self.trunk = [layer(w) for w in self.hidden]
         self.gru = nn.GRUCell(self.hidden[-1], kernel_init=xavier_normal, dtype=self.dtype)
-        self.out = layer(2 * self.latent_dim)
+        self.out = layer(2 * self.latent_dim, head=True)
 
     def embed(self, c):
         for layer in self.trunk:
@@ -241,14 +307,12 @@ class ClubNet(nn.Module):
     @nn.compact
     def __call__(self, x):
         index = itertools.count()  # Dense_<i> in the order the layers are built, as flax's own naming
-        cls = GemmDense if self.gemm else nn.Dense
 
-        def dense(w):
-            return cls(w, kernel_init=default_kernel_init, bias_init=zeros, dtype=self.dtype,
-                       name=f"Dense_{next(index)}")
+        def layer(w, head=False):
+            return dense(w, default_kernel_init, self.dtype, self.gemm, next(index), head)
 
-        mu = dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32)
-        logvar = jnp.tanh(dense(self.latent_dim)(nn.relu(dense(self.hidden)(x))).astype(jnp.float32))
+        mu = layer(self.latent_dim, head=True)(nn.relu(layer(self.hidden)(x))).astype(jnp.float32)
+        logvar = jnp.tanh(layer(self.latent_dim, head=True)(nn.relu(layer(self.hidden)(x))).astype(jnp.float32))
         return mu, logvar
 
 

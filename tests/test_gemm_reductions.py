@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from globex_jax.config import ConfigError, coerce_value, validate
-from globex_jax.networks import GemmDense, Networks, xavier_normal
+from globex_jax.networks import GemmDense, HeadDense, Networks, xavier_normal
 from tests.conftest import three_updates, tiny_config
 
 K = 5  # input features
@@ -198,3 +198,26 @@ def test_gemm_reductions_is_validated():
         validate(*tiny_config("cheetah-vel-sparse", algo=algo))
     for algo in ("globex", "pearl"):
         validate(*tiny_config(algo=algo, gemm_reductions=True))
+
+
+@pytest.mark.parametrize("n", [1, 3, 20])
+def test_gemm_head_is_the_head(n):
+    """The output layer below float32 (HeadDense) with gemm_reductions: nn.Dense's parameters, a float32 result,
+    and the gradients of HeadDense without the flag (float32 kernel and bias sums; the input's in bfloat16) up to
+    summation order and bfloat16 rounding."""
+    kw = {"kernel_init": xavier_normal, "bias_init": nn.initializers.normal(0.5), "dtype": jnp.bfloat16}
+    plain, gemm = HeadDense(n, **kw), HeadDense(n, gemm=True, **kw)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 64, K))
+    params = nn.Dense(n, **kw).init(jax.random.PRNGKey(0), x)
+    _assert_trees_equal(plain.init(jax.random.PRNGKey(0), x), params)
+    _assert_trees_equal(gemm.init(jax.random.PRNGKey(0), x), params)
+    y, y_gemm = plain.apply(params, x), gemm.apply(params, x)
+    assert y.dtype == y_gemm.dtype == jnp.float32 and y_gemm.shape == (3, 64, n)
+    np.testing.assert_allclose(y_gemm, y, rtol=1e-6, atol=1e-6)
+    (gp, gx), (gp_gemm, gx_gemm) = _grads(plain, params, x), _grads(gemm, params, x)
+    assert gx.dtype == gx_gemm.dtype == jnp.float32  # x enters as float32 and is cast inside
+    assert all(leaf.dtype == jnp.float32 for leaf in jax.tree.leaves((gp, gp_gemm)))
+    _assert_trees_close(gp_gemm, gp, rtol=1e-2, atol=1e-2 * float(jnp.abs(gp["params"]["kernel"]).max()))
+    np.testing.assert_allclose(gx_gemm, gx, rtol=2e-2, atol=2e-2 * float(jnp.abs(gx).max()))
+    # the bias gradient is the float32 sum of the float32 upstream gradient: the same in both
+    np.testing.assert_allclose(gp_gemm["params"]["bias"], gp["params"]["bias"], rtol=1e-5)

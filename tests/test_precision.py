@@ -5,6 +5,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 
 from globex_jax.config import Hyper
 from globex_jax.networks import Networks
@@ -62,3 +63,75 @@ def test_a_bfloat16_update_keeps_float32_parameters_and_adam_states():
     assert all(np.isfinite(float(v)) and jnp.asarray(v).dtype == jnp.float32 for v in metrics.values())
     moved = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(state.params))]
     assert max(moved) > 0
+
+
+def _set_head(tree, path, bias_value):
+    """tree with the output layer at path (a tuple of keys under "params") given a zero kernel and a constant
+    bias: its output is then the bias whatever the input."""
+    tree = jax.tree.map(lambda a: a, tree)  # a copy of the nested dicts
+    layer = tree["params"]
+    for k in path:
+        layer = layer[k]
+    layer["kernel"] = jnp.zeros_like(layer["kernel"])
+    layer["bias"] = jnp.full_like(layer["bias"], bias_value)
+    return tree
+
+
+@pytest.mark.parametrize("gemm", [False, True])
+def test_bfloat16_outputs_are_not_rounded_to_bfloat16(gemm):
+    """Each network's output layer adds its float32 bias to a float32 product: with a zero output kernel, every
+    output is the float32 bias exactly (rounded to bfloat16, 300.3 would read 300.0, and 0.3 0.30078125), and the
+    output layers' gradients are float32 sums of float32 upstream gradients."""
+    cfg, env = tiny_config(compute_dtype="bfloat16", gemm_reductions=gemm)
+    cfg_gru, _ = tiny_config(compute_dtype="bfloat16", gemm_reductions=gemm, local_encoder="gru")
+    nets, nets_gru = Networks(cfg, env.obs_size, env.action_size, 5), Networks(cfg_gru, env.obs_size,
+                                                                              env.action_size, 5)
+    params, params_gru = nets.init(jax.random.PRNGKey(0)), nets_gru.init(jax.random.PRNGKey(0))
+    n_rl, n_enc = len(cfg.rl_hidden), len(cfg.encoder_hidden)
+    L, W = cfg.latent_dim, nets_gru.hidden_size
+    q_in = jax.random.normal(jax.random.PRNGKey(1), (9, env.obs_size + env.action_size + nets.z_size))
+    pi_in = jax.random.normal(jax.random.PRNGKey(2), (9, env.obs_size + nets.z_size))
+    c = jax.random.normal(jax.random.PRNGKey(3), (9, nets.context_size))
+    cases = {  # name: (apply(params) -> the output the head gives, params, the head's path, bias)
+        "q1": (lambda p: nets.q.apply(p, q_in), params["q1"], ("MLP_0", f"Dense_{n_rl}"), 300.3),
+        "policy mean": (lambda p: nets.policy.apply(p, pi_in)[0], params["policy"], (f"Dense_{n_rl}",), 0.3),
+        "enc_g mu": (lambda p: nets.enc_g.apply(p, c)[0], params["enc_g"], ("MLP_0", f"Dense_{n_enc}"), 1.01),
+        "club mu": (lambda p: nets.club.apply(p, jnp.ones((9, L)))[0], params["club"], ("Dense_0",), 0.3),
+        "gru head mu": (lambda p: nets_gru.enc_l.apply(p, jnp.ones((9, W)), method="head")[0],
+                        params_gru["enc_l"], ("out",), 0.3),
+    }
+    for name, (apply, p, path, value) in cases.items():
+        p = _set_head(p, path, value)
+        out = apply(p)
+        assert out.dtype == jnp.float32, name
+        np.testing.assert_array_equal(np.asarray(out), np.full(out.shape, value, np.float32), err_msg=name)
+        assert float(jnp.asarray(value, jnp.bfloat16)) != float(np.float32(value))  # the check could fail
+        grads = jax.grad(lambda p: jnp.sum(apply(p) ** 2))(p)
+        head = grads["params"]
+        for k in path:
+            head = head[k]
+        assert head["bias"].dtype == jnp.float32 and head["kernel"].dtype == jnp.float32, name
+        # d/db sum(out^2) = 2 * value * rows for the bias entries of this output (an encoder's first L of its
+        # 2 L: mu), in float32 sums of float32 terms
+        width = out.shape[-1] if out.ndim > 1 else 1
+        np.testing.assert_allclose(np.asarray(head["bias"][:width]), 2 * np.float32(value) * 9, rtol=1e-6,
+                                   err_msg=name)
+
+
+def test_metacure_encoder_heads_are_not_rounded_to_bfloat16():
+    """MetaCURE's SNAIL and LSTM encoders in bfloat16: their (mu, raw) head returns the float32 bias exactly for a
+    zero kernel (bfloat16 would round 1.01 to 1.0078125)."""
+    from globex_jax.algos.metacure.context import Lstm
+    from globex_jax.algos.metacure.snail import Snail
+
+    snail = Snail((8, 8), 4, 2, dtype=jnp.bfloat16)
+    tokens = jax.random.normal(jax.random.PRNGKey(1), (3, 4, 5))
+    p = _set_head(snail.init(jax.random.PRNGKey(0), tokens), ("Dense_2",), 1.01)
+    mu, _ = snail.apply(p, tokens)
+    np.testing.assert_array_equal(np.asarray(mu), np.full(mu.shape, 1.01, np.float32))
+    lstm = Lstm((8, 8), 2, jnp.bfloat16)
+    p = lstm.init(jax.random.PRNGKey(0), 5)
+    p["head"] = _set_head(p["head"], (), 1.01)
+    mu, _ = lstm.sequence(p, tokens)
+    assert mu.dtype == jnp.float32
+    np.testing.assert_array_equal(np.asarray(mu), np.full(mu.shape, 1.01, np.float32))

@@ -30,7 +30,7 @@ import numpy as np
 from globex_jax.algos.metacure import losses
 from globex_jax.algos.metacure.networks import Trunk
 from globex_jax.algos.metacure.snail import Snail
-from globex_jax.networks import VAR_FLOOR
+from globex_jax.networks import VAR_FLOOR, layer_cls
 
 
 def belief_positions(n: int, H: int) -> np.ndarray:
@@ -66,7 +66,7 @@ class Lstm:
         self.embed = Trunk(hidden, dtype=dtype)
         self.width = hidden[-1]
         self.cell = nn.LSTMCell(self.width, dtype=dtype)
-        self.head = nn.Dense(2 * latent_dim, dtype=dtype)
+        self.head = layer_cls(dtype, gemm=False, head=True)(2 * latent_dim, dtype=dtype)  # a float32 output
 
     def init(self, key, token_size: int):
         k1, k2, k3 = jax.random.split(key, 3)

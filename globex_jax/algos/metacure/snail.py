@@ -14,7 +14,7 @@ import flax.linen as nn
 import jax
 import jax.numpy as jnp
 
-from globex_jax.networks import VAR_FLOOR
+from globex_jax.networks import VAR_FLOOR, layer_cls
 
 # MetaCURE's sizes (SPEC_METACURE section 1): 16 filters per dense block, keys and values of 32.
 FILTERS = 16
@@ -111,6 +111,7 @@ class Snail(nn.Module):
         x = AttentionBlock(dtype=self.dtype)(x)
         x = TCBlock(self.seq_len, dtype=self.dtype)(x)
         x = AttentionBlock(dtype=self.dtype)(x)
-        out = nn.Dense(2 * self.latent_dim, dtype=self.dtype)(x).astype(jnp.float32)
+        head = layer_cls(self.dtype, gemm=False, head=True)  # a float32 output, named as the nn.Dense it was
+        out = head(2 * self.latent_dim, dtype=self.dtype, name=f"Dense_{len(self.hidden)}")(x).astype(jnp.float32)
         mu, raw = jnp.split(out, 2, axis=-1)
         return mu, jnp.maximum(jax.nn.softplus(raw), VAR_FLOOR)
