@@ -68,26 +68,34 @@ def _thin(a):
 _dot = kernels.dot
 
 
+def _out_dtype(x, bias):
+    """The dtype a product accumulates to: None (x's own) where the bias is of x's dtype, else the bias's."""
+    return None if bias.dtype == x.dtype else bias.dtype
+
+
 def _gemm_dense_fwd(x, kernel, bias):
     n = kernel.shape[1]
-    y = _dot(x, _thin(kernel), (x.ndim - 1, 0))[..., :n]
+    y = _dot(x, _thin(kernel.astype(x.dtype)), (x.ndim - 1, 0), _out_dtype(x, bias))[..., :n]
     return y + bias, (x, kernel)
 
 
 def _gemm_dense_bwd(res, dy):
     x, kernel = res
     k, n = kernel.shape
-    x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K], [R, max(N, 8)]
-    dx = _dot(dy, kernel, (dy.ndim - 1, 1))  # [..., K]
-    dkernel = _dot(x2, dy2, (0, 0))[:, :n]  # x2.T @ dy2: [K, N]
+    dt = x.dtype
+    x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K], [R, max(N, 8)] (dy in the output's dtype)
+    dx = _dot(dy.astype(dt), kernel.astype(dt), (dy.ndim - 1, 1))  # [..., K]
+    dkernel = _dot(x2, dy2.astype(dt), (0, 0), None if kernel.dtype == dt else kernel.dtype)[:, :n]  # [K, N]
     dbias = column_sums(dy2)[:n]  # ones [8, R] @ dy2, the ones behind a barrier so XLA keeps it a GEMM
     return dx, dkernel, dbias
 
 
 @jax.custom_vjp
 def gemm_dense(x, kernel, bias):
-    """x [..., K] @ kernel [K, N] + bias [N], one dtype throughout; the backward pass's sums over the rows of x
-    (the kernel and bias gradients) are GEMMs."""
+    """x [..., K] @ kernel [K, N] + bias [N], the product in x's dtype (the kernel cast to it), accumulated and
+    returned in the bias's dtype: one dtype throughout for GemmDense, a float32 kernel and bias for a bfloat16
+    HeadDense; the backward pass's sums over the rows of x (the kernel and bias gradients) are GEMMs, the
+    kernel's and the bias's accumulated in their own dtypes."""
     return _gemm_dense_fwd(x, kernel, bias)[0]
 
 
@@ -117,34 +125,6 @@ class GemmDense(nn.Module):
 
 # ---- output layers below float32: the product accumulated and returned in float32 ---------------------------
 
-def _gemm_head_fwd(x, kernel, bias):
-    n = kernel.shape[1]
-    y = _dot(x, _thin(kernel.astype(x.dtype)), (x.ndim - 1, 0), jnp.float32)[..., :n]
-    return y + bias, (x, kernel)
-
-
-def _gemm_head_bwd(res, dy):
-    x, kernel = res
-    k, n = kernel.shape
-    dt = x.dtype
-    x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K] compute dtype, [R, max(N, 8)] float32
-    dx = _dot(dy.astype(dt), kernel.astype(dt), (dy.ndim - 1, 1))  # [..., K], the compute dtype
-    dkernel = _dot(x2, dy2.astype(dt), (0, 0), jnp.float32)[:, :n]  # [K, N] float32
-    dbias = column_sums(dy2)[:n]  # float32
-    return dx, dkernel, dbias
-
-
-@jax.custom_vjp
-def gemm_head(x, kernel, bias):
-    """x [..., K] (the compute dtype) @ kernel [K, N] (float32, multiplied in x's dtype) + bias [N] (float32),
-    accumulated and returned in float32; the backward pass's sums over the rows of x are GEMMs, as
-    gemm_dense's, accumulated in float32."""
-    return _gemm_head_fwd(x, kernel, bias)[0]
-
-
-gemm_head.defvjp(_gemm_head_fwd, _gemm_head_bwd)
-
-
 class HeadDense(nn.Module):
     """An output layer at a compute dtype below float32 (bfloat16): nn.Dense's parameters ("kernel" [in, out],
     then "bias" [out], float32, the same initialiser calls), the inputs and the kernel multiplied in `dtype`, the
@@ -152,7 +132,8 @@ class HeadDense(nn.Module):
 
     Rounding an output to bfloat16 would quantise it to 8 significant bits: a critic's Q of about 300 to steps of
     2, coarser than the TD errors it is fitted to. The fused critics' kernels (kernels.fused_mlp) return their
-    output so too. gemm: the backward pass's row sums as GEMMs (gemm_head), as GemmDense's."""
+    output so too. gemm: the backward pass's row sums as GEMMs (gemm_dense), as GemmDense's, the kernel's and
+    the bias's accumulated in float32."""
 
     features: int
     dtype: Any
@@ -167,7 +148,7 @@ class HeadDense(nn.Module):
         bias = self.param("bias", self.bias_init, (self.features,), jnp.float32)
         x = jnp.asarray(inputs, self.dtype)
         if self.gemm:
-            return gemm_head(x, kernel, bias)
+            return gemm_dense(x, kernel, bias)
         return _dot(x, kernel.astype(self.dtype), (x.ndim - 1, 0), jnp.float32) + bias
 
 
