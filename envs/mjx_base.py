@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import os
 import threading
 
@@ -27,13 +28,30 @@ from mujoco import mjx
 
 from envs.base import EnvState, MetaEnv
 
+# The lock a trace of MJX's constraint solver holds (see "the Newton loop with a fixed trip count" below).
+_SWAP = threading.RLock()
+
+
+def _solver_traced(fn):
+    """fn (an MJX entry point that runs the constraint solver), traced while holding the solver's lock: while one
+    thread traces a fixed-loop function (solver_while_loop), a trace of fn in another thread waits, so it never
+    takes that loop's form. Only the trace holds it; the compiled function runs without it."""
+
+    @functools.wraps(fn)
+    def traced(*args):
+        with _SWAP:
+            return fn(*args)
+
+    return traced
+
+
 # mjx.step and mjx.forward as jitted functions. Inside the trainer's programs each call is then a nested jit:
 # JAX traces it once per argument signature and caches its batching, where a plain call is traced again, and
 # batched again each time a scan's batching rule re-batches the episode body (until the carry's batching
 # settles). XLA inlines the nested calls, so the compiled program computes the same; lowering the cheetah-vel
 # epoch takes about 40% less time (BENCHMARKS.md section 5.2).
-mjx_step = jax.jit(mjx.step)
-mjx_forward = jax.jit(mjx.forward)
+mjx_step = jax.jit(_solver_traced(mjx.step))
+mjx_forward = jax.jit(_solver_traced(mjx.forward))
 mjx_kinematics = jax.jit(mjx.kinematics)
 mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
 
@@ -50,15 +68,13 @@ mjx_rne_postconstraint = jax.jit(mjx.rne_postconstraint)
 # count XLA knows and no host round trip. It costs the skipped trips' work where every episode of the batch
 # would have stopped early. MJX calls `jax.lax.while_loop` through its solver module's name `jax`; while a
 # fixed-loop function is traced, that name is a view of jax whose `lax.while_loop` is the fixed form.
-_SWAP = threading.RLock()
-
-
 @contextlib.contextmanager
 def solver_while_loop(while_loop):
     """While inside (at trace time), MJX's constraint solver calls `while_loop(cond, body, init)` in place of
     `jax.lax.while_loop`: its module's name `jax` is a view of jax whose `lax.while_loop` is `while_loop`. One
-    thread at a time (the CLI traces in a second thread); refuses to nest, or to run if MJX no longer calls jax
-    through that name."""
+    thread at a time (the CLI traces in a second thread), and a trace of mjx_step or mjx_forward in another
+    thread waits meanwhile (_solver_traced); refuses to nest, or to run if MJX no longer calls jax through that
+    name."""
     import mujoco.mjx._src.solver as solver_module
 
     lax = type("lax", (), {"__getattr__": lambda _, name: getattr(jax.lax, name),

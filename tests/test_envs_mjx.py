@@ -389,6 +389,28 @@ def test_newton_loop_option_is_checked():
         SolverOptions(newton_loop="scan")
 
 
+def test_a_trace_of_the_while_form_waits_for_a_fixed_form_trace_in_another_thread():
+    """The solver's lock (envs/mjx_base.py): while one thread is inside solver_while_loop (tracing a fixed-loop
+    function), another thread's trace of an entry point wrapped as mjx_step and mjx_forward are waits, then sees
+    jax itself rather than the view with the fixed loop."""
+    import threading
+    import time
+
+    import mujoco.mjx._src.solver as solver_module
+
+    from envs import mjx_base
+
+    seen = []
+    probe = jax.jit(mjx_base._solver_traced(lambda x: (seen.append(solver_module.jax is jax), x + 1)[1]))
+    other = threading.Thread(target=lambda: probe(jnp.zeros(2)))
+    with mjx_base.solver_while_loop(lambda cond, body, init: init):
+        other.start()
+        time.sleep(0.5)
+        assert seen == [] and other.is_alive()  # it waits for the lock
+    other.join(timeout=60)
+    assert seen == [True]
+
+
 @slow
 def test_fixed_newton_loop_gives_the_while_loops_results_with_known_trip_counts():
     """`newton_loop="fixed"` (envs/mjx_base.py): a vmapped reset and 6 control steps of 4 episodes give the
