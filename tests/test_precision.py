@@ -106,7 +106,7 @@ def test_bfloat16_outputs_are_not_rounded_to_bfloat16(gemm):
         assert out.dtype == jnp.float32, name
         np.testing.assert_array_equal(np.asarray(out), np.full(out.shape, value, np.float32), err_msg=name)
         assert float(jnp.asarray(value, jnp.bfloat16)) != float(np.float32(value))  # the check could fail
-        grads = jax.grad(lambda p: jnp.sum(apply(p) ** 2))(p)
+        grads = jax.grad(lambda q, f=apply: jnp.sum(f(q) ** 2))(p)
         head = grads["params"]
         for k in path:
             head = head[k]
