@@ -114,38 +114,35 @@ class GemmDense(nn.Module):
     kernel_init: nn.initializers.Initializer = default_kernel_init
     bias_init: nn.initializers.Initializer = zeros
 
-    @nn.compact
-    def __call__(self, inputs):
+    def declare(self, inputs):
+        """The layer's (kernel, bias), declared as nn.Dense declares them (from a compact method)."""
         shape = (jnp.shape(inputs)[-1], self.features)
         kernel = self.param("kernel", self.kernel_init, shape, self.param_dtype)
-        bias = self.param("bias", self.bias_init, (self.features,), self.param_dtype)
-        inputs, kernel, bias = promote_dtype(inputs, kernel, bias, dtype=self.dtype)
+        return kernel, self.param("bias", self.bias_init, (self.features,), self.param_dtype)
+
+    @nn.compact
+    def __call__(self, inputs):
+        inputs, kernel, bias = promote_dtype(inputs, *self.declare(inputs), dtype=self.dtype)
         return gemm_dense(inputs, kernel, bias)
 
 
 # ---- output layers below float32: the product accumulated and returned in float32 ---------------------------
 
-class HeadDense(nn.Module):
-    """An output layer at a compute dtype below float32 (bfloat16): nn.Dense's parameters ("kernel" [in, out],
-    then "bias" [out], float32, the same initialiser calls), the inputs and the kernel multiplied in `dtype`, the
-    product accumulated in float32 and the float32 bias added to it: [..., in] -> [..., out] float32, unrounded.
+class HeadDense(GemmDense):
+    """An output layer at a compute dtype below float32 (bfloat16): GemmDense's (nn.Dense's) float32 parameters,
+    the inputs and the kernel multiplied in `dtype`, the product accumulated in float32 and the float32 bias added
+    to it: [..., in] -> [..., out] float32, unrounded.
 
     Rounding an output to bfloat16 would quantise it to 8 significant bits: a critic's Q of about 300 to steps of
     2, coarser than the TD errors it is fitted to. The fused critics' kernels (kernels.fused_mlp) return their
     output so too. gemm: the backward pass's row sums as GEMMs (gemm_dense), as GemmDense's, the kernel's and
     the bias's accumulated in float32."""
 
-    features: int
-    dtype: Any
     gemm: bool = False
-    kernel_init: nn.initializers.Initializer = default_kernel_init
-    bias_init: nn.initializers.Initializer = zeros
 
     @nn.compact
     def __call__(self, inputs):
-        shape = (jnp.shape(inputs)[-1], self.features)
-        kernel = self.param("kernel", self.kernel_init, shape, jnp.float32)
-        bias = self.param("bias", self.bias_init, (self.features,), jnp.float32)
+        kernel, bias = self.declare(inputs)
         x = jnp.asarray(inputs, self.dtype)
         if self.gemm:
             return gemm_dense(x, kernel, bias)
