@@ -1,4 +1,4 @@
-"""Learning: GLOBEX on the point robot improves its adaptation return, seed fixed.
+"""Learning: GLOBEX on the point robot improves its adaptation return, seeds fixed.
 
 For scale: going straight to the goal scores about -4.5, staying at the origin -20,
 and the untrained policy about -25.
@@ -9,7 +9,7 @@ import pytest
 from globex_jax.config import make_config
 from globex_jax.run import Experiment, make_specs
 
-pytestmark = pytest.mark.slow  # 50 epochs of training (make test-slow)
+pytestmark = pytest.mark.slow  # 50 epochs of training, 3 seeds (make test-slow)
 
 # A small config that trains in a few minutes on a 2-core CPU.
 LEARN = dict(
@@ -26,26 +26,32 @@ LEARN = dict(
     beta_g=0.01,  # the weight these gates were measured with, before the point robots' KL calibration
     beta_l=0.01,
 )
-# Measured on the 2-core CPU with the point robot's observation (x, y, d), seed 1 (2026-12-18, at 2e2887f):
-# -19.77 at the first evaluation, -15.45 over epochs 46-50 (-17.9 at epoch 50), so a gain of 4.31. The gates are
-# the measured values less 1.5: a last-5 mean of at least -16.95 and a gain of at least 2.81. The mean of the last
-# 5 evaluations is less noisy than one.
-THRESHOLD = -16.95
-MIN_GAIN = 2.81
-SEED = 1
+# Three seeds vmapped in one program, gated on their means: one seed's result moves with the machine's floating
+# point (seed 1 alone gave a last-5 mean of -15.45 on one 2-core CPU, at 2e2887f, and -17.28 on another, an AVX-512
+# one, at c504562 and since; the first evaluation, -19.77, the same on both), the mean of three much less (seeds 0-4
+# in one program on the second machine: -14.43 / -16.90 / -13.19 / -14.49 / -13.26).
+# Measured on the second machine, 2026-12-25, at 898b196: seeds 0, 1, 2 first evaluation -20.07 / -19.77 / -20.53,
+# last-5 mean -15.08 / -14.89 / -14.79, so a mean of -14.92 and a mean gain of 5.20. The gates are about 2 below:
+# a mean last-5 of at least -17.0 (staying at the origin scores -20) and a mean gain of at least 3.0. The mean of
+# the last 5 evaluations is less noisy than one.
+THRESHOLD = -17.0
+MIN_GAIN = 3.0
+SEEDS = (0, 1, 2)
 
 
-def measure() -> tuple[float, float]:
-    """(the first evaluation's adapt_return, the mean of the last 5) of the learning run."""
+def measure() -> tuple[list[float], list[float]]:
+    """Per seed of SEEDS: (the first evaluation's adapt_return, the mean of the last 5) of the learning run."""
     cfg = make_config("point-robot", "globex", "cpu", LEARN)
-    exp = Experiment(cfg, make_specs([SEED], {}))
+    exp = Experiment(cfg, make_specs(list(SEEDS), {}))
     states = exp.init_state()
     rows = []
     for e in range(cfg.epochs):
         states, m = exp.epoch(states, e)
         exp.check_finite(m, e)
         rows.extend(exp.rows(m, e, 0.0))
-    return rows[0]["adapt_return"], sum(r["adapt_return"] for r in rows[-5:]) / 5
+    by_seed = {s: [r["adapt_return"] for r in rows if r["seed"] == s] for s in SEEDS}
+    assert all(len(v) == cfg.epochs for v in by_seed.values()), {s: len(v) for s, v in by_seed.items()}
+    return [v[0] for v in by_seed.values()], [sum(v[-5:]) / 5 for v in by_seed.values()]
 
 
 def test_globex_learns_point_robot():
@@ -67,5 +73,6 @@ def test_globex_learns_point_robot():
                           timeout=1800)
     assert proc.returncode == 0, proc.stderr[-4000:]
     first, last5 = json.loads(proc.stdout.strip().splitlines()[-1])
-    assert last5 >= THRESHOLD, (first, last5)
-    assert last5 >= first + MIN_GAIN, (first, last5)
+    mean_first, mean_last5 = sum(first) / len(first), sum(last5) / len(last5)
+    assert mean_last5 >= THRESHOLD, (first, last5)
+    assert mean_last5 >= mean_first + MIN_GAIN, (first, last5)
