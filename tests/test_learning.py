@@ -27,9 +27,9 @@ LEARN = dict(
     beta_l=0.01,
 )
 # Three seeds vmapped in one program, gated on their means: one seed's result moves with the machine's floating
-# point (seed 1 alone gave a last-5 mean of -15.45 on one 2-core CPU, at 2e2887f, and -17.28 on another, an AVX-512
-# one, at c504562 and since; the first evaluation, -19.77, the same on both), the mean of three much less (seeds 0-4
-# in one program on the second machine: -14.43 / -16.90 / -13.19 / -14.49 / -13.26).
+# point and with the program it runs in (seed 1's last-5 mean: -15.45 alone on one 2-core CPU, at 2e2887f; on an
+# AVX-512 one, -17.28 alone at c504562 and since, -16.90 among seeds 0-4 and -14.89 among seeds 0-2; the first
+# evaluation, -19.77, the same in all), the mean of seeds 0-2 much less (-14.84 among seeds 0-4, -14.92 alone).
 # Measured on the second machine, 2026-12-25, at 898b196: seeds 0, 1, 2 first evaluation -20.07 / -19.77 / -20.53,
 # last-5 mean -15.08 / -14.89 / -14.79, so a mean of -14.92 and a mean gain of 5.20. The gates are about 2 below:
 # a mean last-5 of at least -17.0 (staying at the origin scores -20) and a mean gain of at least 3.0. The mean of
