@@ -68,14 +68,15 @@ def _thin(a):
 _dot = kernels.dot
 
 
-def _out_dtype(x, bias):
-    """The dtype a product accumulates to: None (x's own) where the bias is of x's dtype, else the bias's."""
-    return None if bias.dtype == x.dtype else bias.dtype
+def _accumulate_in(dtype, target):
+    """The preferred element type of a product of `dtype` operands returned in `target`: None (the operands'
+    own) where they are the same."""
+    return None if target == dtype else target
 
 
 def _gemm_dense_fwd(x, kernel, bias):
     n = kernel.shape[1]
-    y = _dot(x, _thin(kernel.astype(x.dtype)), (x.ndim - 1, 0), _out_dtype(x, bias))[..., :n]
+    y = _dot(x, _thin(kernel.astype(x.dtype)), (x.ndim - 1, 0), _accumulate_in(x.dtype, bias.dtype))[..., :n]
     return y + bias, (x, kernel)
 
 
@@ -85,7 +86,7 @@ def _gemm_dense_bwd(res, dy):
     dt = x.dtype
     x2, dy2 = x.reshape(-1, k), _thin(dy.reshape(-1, n))  # [R, K], [R, max(N, 8)] (dy in the output's dtype)
     dx = _dot(dy.astype(dt), kernel.astype(dt), (dy.ndim - 1, 1))  # [..., K]
-    dkernel = _dot(x2, dy2.astype(dt), (0, 0), None if kernel.dtype == dt else kernel.dtype)[:, :n]  # [K, N]
+    dkernel = _dot(x2, dy2.astype(dt), (0, 0), _accumulate_in(dt, kernel.dtype))[:, :n]  # [K, N]
     dbias = column_sums(dy2)[:n]  # ones [8, R] @ dy2, the ones behind a barrier so XLA keeps it a GEMM
     return dx, dkernel, dbias
 
