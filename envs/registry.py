@@ -46,6 +46,12 @@ def env_class(name: str) -> type[MetaEnv]:
 NEWTON_LOOPS = ("while", "fixed")
 
 
+def no_solver_refusal(name: str) -> str:
+    """Why newton_loop=fixed is refused for `name`, an environment without a MuJoCo constraint solver."""
+    return (f"{name} has no MuJoCo constraint solver (it is pure JAX); newton_loop=fixed applies to the MuJoCo "
+            "environments only, leave it while")
+
+
 def make_env(name: str, newton_loop: str = "while") -> MetaEnv:
     """The environment of that name. newton_loop (config field `newton_loop`): the form of MJX's Newton loop,
     `while` (MJX's own, the default) or `fixed` (a loop of the solver's `iterations` trips with the same results;
@@ -57,6 +63,5 @@ def make_env(name: str, newton_loop: str = "while") -> MetaEnv:
         return cls()
     solver = getattr(cls, "default_solver", None)
     if solver is None:
-        raise ValueError(f"newton_loop: {name} has no MuJoCo constraint solver (it is pure JAX); "
-                         "newton_loop=fixed applies to the MuJoCo environments only, leave it while")
+        raise ValueError(f"newton_loop: {no_solver_refusal(name)}")
     return cls(solver=dataclasses.replace(solver, newton_loop=newton_loop))

@@ -14,6 +14,8 @@ from typing import Any
 import jax.numpy as jnp
 from flax import struct
 
+from envs.registry import NEWTON_LOOPS, no_solver_refusal
+
 ALGOS = ("globex", "pearl", "metacure", "globex-metacure")
 # The MetaCURE family (SPEC_METACURE.md): an exploration policy pi_e beside the exploitation policy, one trainer
 # (globex_jax/algos/metacure) with MetaCURE's sequence encoder or GLOBEX's global-local pair.
@@ -28,7 +30,6 @@ MI_NEGATIVES = ("all_pairs", "other_tasks")
 EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
 COMPUTE_DTYPES = ("float32", "bfloat16")
-NEWTON_LOOPS = ("while", "fixed")  # envs.registry.NEWTON_LOOPS
 
 TRACED_FIELDS = (
     "beta_g",
@@ -520,8 +521,7 @@ def validate(cfg: Config, env: Any) -> None:
         bad("env", f"config names {cfg.env!r} but the environment is {env.name!r}")
     solver = getattr(env, "solver", None)
     if solver is None and cfg.newton_loop != "while":
-        bad("newton_loop", f"{cfg.env} has no MuJoCo constraint solver (it is pure JAX); newton_loop=fixed "
-                           "applies to the MuJoCo environments only, leave it while")
+        bad("newton_loop", no_solver_refusal(cfg.env))
     if solver is not None and (solver.newton_loop or "while") != cfg.newton_loop:
         bad("newton_loop", f"the config asks for {cfg.newton_loop!r} but the environment was built with "
                            f"{solver.newton_loop or 'while'!r}; build it with envs.registry.make_env({cfg.env!r}, "
