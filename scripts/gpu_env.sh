@@ -10,6 +10,8 @@ fi
 export PYTHONUNBUFFERED=1
 # the fast GPU setting (README, "Using a GPU") as experiments.train / experiments.speed flags; PEARL drops the last
 export GPU_FAST_SET="--set matmul_precision=high --set compute_dtype=bfloat16 --set pad_hidden_to=64 --set gemm_reductions=true --set paired_critics=true --set paired_encoders=true"
+# the checked GPU setting (README, "Using a GPU"): the fast one without bfloat16, which passes the learning checks
+export GPU_CHECKED_SET="--set matmul_precision=high --set pad_hidden_to=64 --set gemm_reductions=true --set paired_critics=true --set paired_encoders=true"
 # the commit the copy came from (scripts/gpu_stamp.sh, run before the call), for the tables and config.json
 [ -f .whl/SOURCE_COMMIT ] && export GLOBEX_SOURCE_COMMIT=$(cat .whl/SOURCE_COMMIT) && echo "source commit $GLOBEX_SOURCE_COMMIT"
 nvidia-smi -L 2>/dev/null
