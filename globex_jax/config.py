@@ -30,6 +30,8 @@ MI_NEGATIVES = ("all_pairs", "other_tasks")
 EVAL_BELIEFS = ("reset", "chain")
 MATMUL_PRECISIONS = ("highest", "high", "default")
 COMPUTE_DTYPES = ("float32", "bfloat16")
+# the networks compute_dtype applies to: every one, the SAC networks (policy, Q, V), or the critics (Q, V) only
+COMPUTE_DTYPE_SCOPES = ("all", "rl", "critics")
 
 TRACED_FIELDS = (
     "beta_g",
@@ -142,6 +144,8 @@ class Config:
     max_to_keep: int = 3
     matmul_precision: str = "highest"
     compute_dtype: str = "float32"
+    # which networks compute in compute_dtype (the others in float32): all, rl (policy and critics) or critics
+    compute_dtype_scope: str = "all"
     # round the hidden widths of the MLPs, policy and critics up to a multiple of this, with the extra units held
     # at exactly zero (globex_jax/networks.py); 0 = off
     pad_hidden_to: int = 0
@@ -505,7 +509,7 @@ def validate(cfg: Config, env: Any) -> None:
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS,
         mi_negatives=MI_NEGATIVES, eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS,
-        compute_dtype=COMPUTE_DTYPES, encoder=ENCODERS, oracle=ORACLES, newton_loop=NEWTON_LOOPS,
+        compute_dtype=COMPUTE_DTYPES, compute_dtype_scope=COMPUTE_DTYPE_SCOPES, encoder=ENCODERS, oracle=ORACLES, newton_loop=NEWTON_LOOPS,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:
@@ -539,9 +543,14 @@ def validate(cfg: Config, env: Any) -> None:
         bad("local_segment", "only local_encoder=gru samples context segments; leave it 0 with mlp")
     if isinstance(cfg.pad_hidden_to, bool) or not isinstance(cfg.pad_hidden_to, int) or cfg.pad_hidden_to < 0:
         bad("pad_hidden_to", f"expected an integer >= 0 (0: off), got {cfg.pad_hidden_to!r}")
+    if cfg.compute_dtype_scope != "all" and cfg.compute_dtype == "float32":
+        bad("compute_dtype_scope", f"{cfg.compute_dtype_scope!r} picks the networks that compute below float32; "
+                                   "it needs compute_dtype=bfloat16 (at float32 leave it all)")
     if metacure:
         if cfg.pad_hidden_to:
             bad("pad_hidden_to", f"{cfg.algo}'s networks are not padded; leave it 0")
+        if cfg.compute_dtype_scope != "all":
+            bad("compute_dtype_scope", f"{cfg.algo}'s networks all compute in compute_dtype; leave it all")
         if cfg.gemm_reductions:
             bad("gemm_reductions", f"{cfg.algo}'s networks do not use GemmDense; leave it false")
         if cfg.fused_critics:
@@ -703,6 +712,9 @@ FIELD_DOCS: dict[str, str] = {
     "compute_dtype": "dtype of activations and matmul inputs: float32 (the default) or bfloat16; parameters, "
                      "optimiser states and each network's output layer (accumulated in float32, not rounded) stay "
                      "float32",
+    "compute_dtype_scope": "which networks compute in compute_dtype, the others in float32: all (the default), "
+                           "rl (the policy and the critics; the encoders, decoder and vCLUB net in float32) or "
+                           "critics (Q and V only); needs compute_dtype=bfloat16 where not all; GLOBEX and PEARL",
     "pad_hidden_to": "speed only: round every MLP, policy and critic hidden width up to a multiple of this (e.g. "
                      "8: 300 -> 304), the extra units held at exactly zero, so the function learnt is the same; "
                      "0 (the default) = off; GLOBEX and PEARL (not the GRU encoder)",

@@ -7,6 +7,8 @@ inputs. Parameters are float32 whatever it is (flax's `param_dtype`), so the opt
 float32, and every module returns float32, so the losses are computed in float32. Below float32 each module's
 output layer (HeadDense) accumulates and returns its product in float32, with the float32 bias, so an output (a
 Q value, a policy mean, an embedding's mean and variance, a prediction) is not rounded to the compute dtype.
+`compute_dtype_scope` (Networks) picks the networks built at the compute dtype: all, the SAC networks (rl: the
+policy, Q and V) or the critics (Q and V); the others are built at float32.
 
 `pad_to` (config field `pad_hidden_to`; 0 = off) rounds every hidden width of the MLPs, the policy and the
 critics up to a multiple of it, e.g. 300 -> 304 (bfloat16 rows of 16-byte multiples) or 320. The extra units are
@@ -371,7 +373,10 @@ class Networks:
 
     def __init__(self, cfg, obs_size: int, action_size: int, context_size: int):
         L = cfg.latent_dim
-        dt = jnp.dtype(cfg.compute_dtype)
+        # compute_dtype for the networks of compute_dtype_scope, float32 for the others
+        low, scope = jnp.dtype(cfg.compute_dtype), cfg.compute_dtype_scope
+        dt = low if scope == "all" else jnp.dtype(jnp.float32)  # the encoders, the decoder, the vCLUB net
+        dt_pi = low if scope in ("all", "rl") else jnp.dtype(jnp.float32)
         pad, gemm = cfg.pad_hidden_to, cfg.gemm_reductions
         self.globex = cfg.algo == "globex"
         # The recurrent local encoder, and the width of its state (0: none, the MLP encoder or PEARL).
@@ -382,10 +387,10 @@ class Networks:
             cfg.encoder_hidden, L, dtype=dt, pad_to=pad, gemm=gemm)
         self.dec = MLP(cfg.decoder_hidden, context_size, dtype=dt, pad_to=pad, gemm=gemm)
         self.club = ClubNet(cfg.club_hidden, L, dtype=dt, gemm=gemm)
-        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt, pad_to=pad, gemm=gemm)
+        self.policy = Policy(cfg.rl_hidden, action_size, dtype=dt_pi, pad_to=pad, gemm=gemm)
         fused = cfg.fused_critics
-        self.q = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm, fused=fused)
-        self.v = Scalar(cfg.rl_hidden, dtype=dt, pad_to=pad, gemm=gemm, fused=fused)
+        self.q = Scalar(cfg.rl_hidden, dtype=low, pad_to=pad, gemm=gemm, fused=fused)
+        self.v = Scalar(cfg.rl_hidden, dtype=low, pad_to=pad, gemm=gemm, fused=fused)
         self.obs_size, self.action_size, self.context_size = obs_size, action_size, context_size
         zg = L if cfg.sample_global_embedding else 2 * L
         zl = (L if cfg.sample_local_embedding else 2 * L) if self.globex else 0

@@ -135,3 +135,60 @@ def test_metacure_encoder_heads_are_not_rounded_to_bfloat16():
     mu, _ = lstm.sequence(p, tokens)
     assert mu.dtype == jnp.float32
     np.testing.assert_array_equal(np.asarray(mu), np.full(mu.shape, 1.01, np.float32))
+
+
+@pytest.mark.parametrize("scope, low", [("all", {"enc_g", "enc_l", "dec", "club", "policy", "q", "v"}),
+                                        ("rl", {"policy", "q", "v"}), ("critics", {"q", "v"})])
+def test_compute_dtype_scope_picks_the_networks_that_compute_in_bfloat16(scope, low):
+    """compute_dtype_scope: the named networks multiply in bfloat16, every other one in float32 (its dots' inputs
+    are float32), with the same float32 parameters from the same key."""
+    cfg, env = tiny_config(compute_dtype="bfloat16", compute_dtype_scope=scope)
+    nets = Networks(cfg, env.obs_size, env.action_size, 5)
+    params = nets.init(jax.random.PRNGKey(0))
+    ref = Networks(tiny_config()[0], env.obs_size, env.action_size, 5).init(jax.random.PRNGKey(0))
+    assert jax.tree.structure(params) == jax.tree.structure(ref)
+    assert all(np.array_equal(a, b) for a, b in zip(jax.tree.leaves(params), jax.tree.leaves(ref)))
+    L = cfg.latent_dim
+    c = jax.random.normal(jax.random.PRNGKey(3), (4, nets.context_size))
+    applies = {
+        "enc_g": (lambda p: nets.enc_g.apply(p, c), params["enc_g"]),
+        "enc_l": (lambda p: nets.enc_l.apply(p, c), params["enc_l"]),
+        "dec": (lambda p: nets.dec.apply(p, jnp.ones((4, 2 * L))), params["dec"]),
+        "club": (lambda p: nets.club.apply(p, jnp.ones((4, L))), params["club"]),
+        "policy": (lambda p: nets.policy.apply(p, jnp.ones((4, env.obs_size + nets.z_size))), params["policy"]),
+        "q": (lambda p: nets.q.apply(p, jnp.ones((4, env.obs_size + env.action_size + nets.z_size))),
+              params["q1"]),
+        "v": (lambda p: nets.v.apply(p, jnp.ones((4, env.obs_size + nets.z_size))), params["v"]),
+    }
+    for name, (apply, p) in applies.items():
+        want = {"bfloat16"} if name in low else {"float32"}
+        assert _dot_input_dtypes(apply, p) == want, (scope, name)
+        assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(apply(p))), (scope, name)
+
+
+def test_a_critics_only_bfloat16_update_trains_in_float32_states():
+    cfg, env = tiny_config(compute_dtype="bfloat16", compute_dtype_scope="critics")
+    trainer = Trainer(cfg, env)
+    key = jax.random.PRNGKey(0)
+    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
+    state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
+    new, metrics = jax.jit(trainer.update)(state, Hyper.from_config(cfg), jax.random.PRNGKey(2))
+    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
+    assert all(np.isfinite(float(v)) for v in metrics.values())
+    # the same update in float32 everywhere differs: the critics really computed in bfloat16
+    ref, _ = jax.jit(Trainer(tiny_config()[0], env).update)(state, Hyper.from_config(cfg), jax.random.PRNGKey(2))
+    assert not np.array_equal(np.asarray(new.params["q1"]["params"]["MLP_0"]["Dense_0"]["kernel"]),
+                              np.asarray(ref.params["q1"]["params"]["MLP_0"]["Dense_0"]["kernel"]))
+
+
+@pytest.mark.parametrize("overrides, match", [
+    (dict(compute_dtype_scope="critics"), "compute_dtype_scope: .*needs compute_dtype=bfloat16"),
+    (dict(compute_dtype_scope="everything", compute_dtype="bfloat16"), "compute_dtype_scope: got 'everything'"),
+    (dict(algo="metacure", compute_dtype_scope="rl", compute_dtype="bfloat16"),
+     "compute_dtype_scope: metacure's networks all compute in compute_dtype"),
+])
+def test_compute_dtype_scope_is_validated(overrides, match):
+    from globex_jax.config import ConfigError, validate
+
+    with pytest.raises(ConfigError, match=match):
+        validate(*tiny_config(**overrides))
