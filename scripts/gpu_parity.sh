@@ -7,7 +7,8 @@
 # `experiments.parity` compares each setting with the reference. Logs, metrics and parity tables go to $OUT.
 #
 #   bash scripts/gpu_parity.sh                   # on the GPU machine, .whl carried
-#   ENV=point-robot EPOCHS=100 bash scripts/gpu_parity.sh
+#   ENV=point-robot EPOCHS=30 bash scripts/gpu_parity.sh
+#   SETTINGS="highest=--set matmul_precision=highest;checked=$GPU_CHECKED_SET" bash scripts/gpu_parity.sh
 # FIELDS: the config fields the settings may differ in (default: the speed options).
 set -u
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
