@@ -8,7 +8,8 @@
 #
 #   bash scripts/gpu_parity.sh                   # on the GPU machine, .whl carried
 #   ENV=point-robot EPOCHS=30 bash scripts/gpu_parity.sh
-#   SETTINGS="highest=--set matmul_precision=highest;checked=$GPU_CHECKED_SET" bash scripts/gpu_parity.sh
+#   source scripts/gpu_env.sh && SETTINGS="highest=--set matmul_precision=highest;checked=$GPU_CHECKED_SET" \
+#     bash scripts/gpu_parity.sh
 # FIELDS: the config fields the settings may differ in (default: the speed options).
 set -u
 OUT=${OUT:-runs/gpu}; mkdir -p "$OUT"; OUT=$(cd "$OUT" && pwd)
