@@ -500,6 +500,22 @@ def test_parity_cuts_both_sides_at_epochs(tiny_runs, tmp_path):
     assert parity.parity(base, new, ["matmul_precision"], epochs=EPOCHS)["verdict"] == "worse"
 
 
+@pytest.mark.parametrize("new_scope, ok", [("all", True), ("critics", False)])
+def test_parity_reads_a_field_the_base_predates_as_its_default(tiny_runs, tmp_path, capsys, new_scope, ok):
+    """A base run made before compute_dtype_scope existed (its config.json lacks it) pairs with a run at the
+    field's default, and not with one at another value unless that field is named."""
+    values = {0: -10.0, 1: -12.0}
+    base, new = parity_pair(tiny_runs, tmp_path, values, values, new_config={"compute_dtype_scope": new_scope})
+    path = os.path.join(base, "config.json")
+    record = json.load(open(path))
+    del record["config"]["compute_dtype_scope"]
+    json.dump(record, open(path, "w"))
+    assert run_parity(base, new) == (0 if ok else 2)
+    if not ok:
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("error: compute_dtype_scope: ") and "'all'" in err and "'critics'" in err, err
+
+
 @pytest.mark.parametrize("case, message", [
     ("other-field", "beta_g: "),
     ("epochs-field", "epochs: "),
