@@ -22,7 +22,6 @@ one line on stderr naming the problem.
 from __future__ import annotations
 
 import argparse
-import dataclasses
 import json
 import os
 import sys
@@ -31,11 +30,6 @@ import numpy as np
 
 from experiments import stats
 from experiments.rundirs import NOT_COMPARED, ReportError, Run, load_run_dir
-from globex_jax.config import Config
-
-# A config field added after a run was made is absent from its config.json; the run had the field's default
-# program (a new field's default keeps the program as it was), so it compares as that default.
-_DEFAULTS = {f.name: f.default for f in dataclasses.fields(Config) if f.default is not dataclasses.MISSING}
 
 ALPHA = 0.1
 MARGIN = 0.05
@@ -51,25 +45,19 @@ def _side(run_dir: str, metric: str) -> dict[int, Run]:
     return {r.seed: r for r in runs}
 
 
-def _value(run: Run, field: str):
-    """The run's config value of field, a field its config.json lacks as the field's default."""
-    return run.config.get(field, _DEFAULTS.get(field))
-
-
 def _check(base: Run, new: Run, fields: set[str], cut: bool, allow_commit_mismatch: bool) -> None:
     if base.preset != new.preset:
         raise ReportError(f"preset: {base.where()} has {base.preset!r} and {new.where()} has {new.preset!r}")
     allowed = set(fields) | set(NOT_COMPARED) | ({"epochs"} if cut else set())
-
     for field in sorted(set(base.config) | set(new.config)):
-        if field in allowed or _value(base, field) == _value(new, field):
+        if field in allowed or base.config.get(field) == new.config.get(field):
             continue
         hint = ("; pass --epochs N to compare both at epoch N" if field == "epochs"
                 else "; name it with --field if it is part of the compared setting")
-        raise ReportError(f"{field}: {base.where()} has {_value(base, field)!r} and {new.where()} has "
-                          f"{_value(new, field)!r}, but the two sides may differ only in "
+        raise ReportError(f"{field}: {base.where()} has {base.config.get(field)!r} and {new.where()} has "
+                          f"{new.config.get(field)!r}, but the two sides may differ only in "
                           f"{', '.join(sorted(fields))}{hint}")
-    if not any(_value(base, f) != _value(new, f) for f in fields):
+    if not any(base.config.get(f) != new.config.get(f) for f in fields):
         raise ReportError(f"field: {base.dir} and {new.dir} have the same {', '.join(sorted(fields))}: "
                           "nothing is compared")
     commits = [r.git.get("commit") if r.git else None for r in (base, new)]
@@ -124,7 +112,7 @@ def parity(base_dir: str, new_dir: str, fields: list[str], epochs: int | None = 
     base_mean = float(np.mean(b))
     floor = -margin * abs(base_mean)
     ok_test, ok_margin = p > alpha, mean_d >= floor
-    setting = {side: {f: _value(r, f) for f in fields}
+    setting = {side: {f: r.config.get(f) for f in fields}
                for side, r in (("base", base[seeds[0]]), ("new", new[seeds[0]]))}
     return dict(
         env=base[seeds[0]].env, algo=base[seeds[0]].algo, preset=base[seeds[0]].preset, metric=metric,

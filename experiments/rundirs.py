@@ -29,7 +29,7 @@ class ReportError(ValueError):
 NOT_COMPARED = ("checkpoint_every", "max_to_keep")
 # Config fields added after runs were recorded, with the value the earlier code ran: a config.json without the
 # field reads as having that value, so old and new runs still compare.
-ADDED_FIELDS = {"newton_loop": "while"}
+ADDED_FIELDS = {"newton_loop": "while", "compute_dtype_scope": "all"}
 
 # Per-run scalars computed from the metrics rows: final performance of each key that the rows carry.
 ROW_METRICS = ("adapt_return", "adapt_return_chain", "success_rate")
