@@ -509,7 +509,8 @@ def validate(cfg: Config, env: Any) -> None:
     choices = dict(
         local_prior=LOCAL_PRIORS, local_init=LOCAL_INITS, local_encoder=LOCAL_ENCODERS,
         mi_negatives=MI_NEGATIVES, eval_belief=EVAL_BELIEFS, matmul_precision=MATMUL_PRECISIONS,
-        compute_dtype=COMPUTE_DTYPES, compute_dtype_scope=COMPUTE_DTYPE_SCOPES, encoder=ENCODERS, oracle=ORACLES, newton_loop=NEWTON_LOOPS,
+        compute_dtype=COMPUTE_DTYPES, compute_dtype_scope=COMPUTE_DTYPE_SCOPES, encoder=ENCODERS, oracle=ORACLES,
+        newton_loop=NEWTON_LOOPS,
     )
     for name, allowed in choices.items():
         if getattr(cfg, name) not in allowed:

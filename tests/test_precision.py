@@ -50,8 +50,9 @@ def test_bfloat16_networks_compute_in_bfloat16_and_return_float32():
     assert 1e-5 < err < 3e-2, err
 
 
-def test_a_bfloat16_update_keeps_float32_parameters_and_adam_states():
-    cfg, env = tiny_config(compute_dtype="bfloat16")
+@pytest.mark.parametrize("scope", ["all", "critics"])
+def test_a_bfloat16_update_keeps_float32_parameters_and_adam_states(scope):
+    cfg, env = tiny_config(compute_dtype="bfloat16", compute_dtype_scope=scope)
     trainer = Trainer(cfg, env)
     key = jax.random.PRNGKey(0)
     train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
@@ -63,15 +64,24 @@ def test_a_bfloat16_update_keeps_float32_parameters_and_adam_states():
     assert all(np.isfinite(float(v)) and jnp.asarray(v).dtype == jnp.float32 for v in metrics.values())
     moved = [float(jnp.max(jnp.abs(a - b))) for a, b in zip(jax.tree.leaves(new.params), jax.tree.leaves(state.params))]
     assert max(moved) > 0
+    # the same update in float32 differs: the critics really computed in bfloat16, in either scope
+    ref, _ = jax.jit(Trainer(tiny_config()[0], env).update)(state, Hyper.from_config(cfg), jax.random.PRNGKey(2))
+    q1_first = ("q1", "params", "MLP_0", "Dense_0", "kernel")
+    assert not np.array_equal(np.asarray(_at(new.params, q1_first)), np.asarray(_at(ref.params, q1_first)))
+
+
+def _at(tree, path):
+    """The subtree of a nested dict at a tuple of keys."""
+    for k in path:
+        tree = tree[k]
+    return tree
 
 
 def _set_head(tree, path, bias_value):
     """tree with the output layer at path (a tuple of keys under "params") given a zero kernel and a constant
     bias: its output is then the bias whatever the input."""
     tree = jax.tree.map(lambda a: a, tree)  # a copy of the nested dicts
-    layer = tree["params"]
-    for k in path:
-        layer = layer[k]
+    layer = _at(tree["params"], path)
     layer["kernel"] = jnp.zeros_like(layer["kernel"])
     layer["bias"] = jnp.full_like(layer["bias"], bias_value)
     return tree
@@ -107,9 +117,7 @@ def test_bfloat16_outputs_are_not_rounded_to_bfloat16(gemm):
         np.testing.assert_array_equal(np.asarray(out), np.full(out.shape, value, np.float32), err_msg=name)
         assert float(jnp.asarray(value, jnp.bfloat16)) != float(np.float32(value))  # the check could fail
         grads = jax.grad(lambda q, f=apply: jnp.sum(f(q) ** 2))(p)
-        head = grads["params"]
-        for k in path:
-            head = head[k]
+        head = _at(grads["params"], path)
         assert head["bias"].dtype == jnp.float32 and head["kernel"].dtype == jnp.float32, name
         # d/db sum(out^2) = 2 * value * rows for the bias entries of this output (an encoder's first L of its
         # 2 L: mu), in float32 sums of float32 terms
@@ -164,21 +172,6 @@ def test_compute_dtype_scope_picks_the_networks_that_compute_in_bfloat16(scope, 
         want = {"bfloat16"} if name in low else {"float32"}
         assert _dot_input_dtypes(apply, p) == want, (scope, name)
         assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(apply(p))), (scope, name)
-
-
-def test_a_critics_only_bfloat16_update_trains_in_float32_states():
-    cfg, env = tiny_config(compute_dtype="bfloat16", compute_dtype_scope="critics")
-    trainer = Trainer(cfg, env)
-    key = jax.random.PRNGKey(0)
-    train, test = env.task_banks(key, cfg.num_train_tasks, cfg.num_test_tasks)
-    state = jax.jit(trainer.write)(jax.jit(trainer.init)(key, train, test))
-    new, metrics = jax.jit(trainer.update)(state, Hyper.from_config(cfg), jax.random.PRNGKey(2))
-    assert all(x.dtype == jnp.float32 for x in jax.tree.leaves(new.params))
-    assert all(np.isfinite(float(v)) for v in metrics.values())
-    # the same update in float32 everywhere differs: the critics really computed in bfloat16
-    ref, _ = jax.jit(Trainer(tiny_config()[0], env).update)(state, Hyper.from_config(cfg), jax.random.PRNGKey(2))
-    assert not np.array_equal(np.asarray(new.params["q1"]["params"]["MLP_0"]["Dense_0"]["kernel"]),
-                              np.asarray(ref.params["q1"]["params"]["MLP_0"]["Dense_0"]["kernel"]))
 
 
 @pytest.mark.parametrize("overrides, match", [
