@@ -10,8 +10,9 @@
 #   ENV=point-robot EPOCHS=30 bash scripts/gpu_parity.sh
 #   source scripts/gpu_env.sh && SETTINGS="highest=--set matmul_precision=highest;checked=$GPU_CHECKED_SET" \
 #     bash scripts/gpu_parity.sh
-#   REF=results/parity/cheetah-vel-highest50 SETTINGS="crit=$GPU_FAST_SET --set compute_dtype_scope=critics" \
-#     bash scripts/gpu_parity.sh      # against a recorded reference run: every setting is a new one
+#   source scripts/gpu_env.sh && REF=results/parity/cheetah-vel-highest50 \
+#     SETTINGS="crit=$GPU_FAST_SET --set compute_dtype_scope=critics" bash scripts/gpu_parity.sh
+#     # against a recorded reference run: every setting is a new one
 # FIELDS: the config fields the settings may differ in (default: the speed options).
 # REF: a reference run directory already made (in the checkout, e.g. results/parity/...): it is not rerun, and the
 # comparisons pass --allow-commit-mismatch (say in the results which commits the two sides ran).
